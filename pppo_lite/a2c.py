@@ -186,7 +186,7 @@ def train(cfg: A2CConfig, env=None, progress: bool = False) -> core.History:
     if env is None:
         env = cmdp.make_vec(cfg.env_id, cfg.n_envs)
     obs_dim, n_actions = check_discrete_vec_env(env, cfg.n_envs)
-    cost_limit = float(getattr(env, "cost_limit", math.inf))
+    cost_limit = float(cmdp.constraint_attr(env, "cost_limit", math.inf))
     policy, value_fn = build_actor_critic(obs_dim, n_actions, cfg.hidden_sizes, cfg.activation, gen)
     params = list(policy.parameters()) + list(value_fn.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)

@@ -59,9 +59,29 @@ __all__ = [
     "registered_ids",
     "spec_of",
     "CMDPSpec",
+    "constraint_attr",
 ]
 
 CostFn = Callable[[Any, Any, Any, dict], float]
+
+
+def constraint_attr(env, name: str, default=None):
+    """Return ``env``'s attribute ``name`` (e.g. ``cost_limit`` or ``gamma``), looking through
+    any wrappers around the :class:`ConstrainedEnv` / :class:`ConstrainedVectorEnv` that set it.
+
+    Gymnasium 1.x wrappers do not forward attributes: ``RecordEpisodeStatistics(make_vec(...))
+    .cost_limit`` raises AttributeError, so a plain ``getattr(env, "cost_limit", default)``
+    silently trains with no C_max. This walks the ``.env`` chain instead and returns ``default``
+    only when no layer has the attribute.
+    """
+    seen = set()
+    layer = env
+    while layer is not None and id(layer) not in seen:
+        seen.add(id(layer))
+        if name in getattr(layer, "__dict__", {}) or hasattr(type(layer), name):
+            return getattr(layer, name)
+        layer = getattr(layer, "env", None)
+    return default
 
 
 def _check_cost_limit(cost_limit: float) -> float:

@@ -38,6 +38,8 @@ import torch
 from scipy.special import expit as _expit
 from torch import nn
 
+from pppo_lite import cmdp
+
 __all__ = [
     "make_generators", "setup_torch", "mlp", "init_linear", "CategoricalPolicy", "numpy_forward",
     "Batch", "collect_episodes", "StepCollector",
@@ -391,7 +393,7 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     maps a batch of observations to actions and their behaviour log-probabilities.
     """
     n = env.num_envs
-    gamma = float(getattr(env, "gamma", 1.0))
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
     running = np.ones(n, dtype=bool)
     obs_l, act_l, logp_l, rew_l, cost_l, next_l, term_l, trunc_l, valid_l = ([] for _ in range(9))
@@ -441,7 +443,7 @@ class StepCollector:
         self.env, self.rng = env, rng
         self.obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
         self.autoreset = np.zeros(env.num_envs, dtype=bool)
-        self.stats = _EpisodeStats(env.num_envs, float(getattr(env, "gamma", 1.0)))
+        self.stats = _EpisodeStats(env.num_envs, float(cmdp.constraint_attr(env, "gamma", 1.0)))
         self.total_steps = 0
 
     def collect(self, act_fn: ActFn, n_steps: int) -> Batch:

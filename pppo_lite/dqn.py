@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 import pppo_lite
-from pppo_lite import core
+from pppo_lite import cmdp, core
 
 __all__ = ["DQNConfig", "train", "td_target", "ReplayBuffer", "polyak_update", "linear_schedule",
            "check_discrete", "q_network", "td_loss"]
@@ -305,7 +305,7 @@ def train_agent(cfg: DQNConfig, env=None, progress: bool = False):
     env = _make_env(cfg, env)
     n_act = check_discrete(env.single_action_space, "DQN")
     obs_dim = int(np.prod(env.single_observation_space.shape))
-    cost_limit = float(getattr(env, "cost_limit", float("inf")))
+    cost_limit = float(cmdp.constraint_attr(env, "cost_limit", float("inf")))
 
     q_net = q_network(obs_dim, n_act, cfg.hidden, cfg.activation, gen)
     q_target = q_network(obs_dim, n_act, cfg.hidden, cfg.activation, gen)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 import pppo_lite
-from pppo_lite import core
+from pppo_lite import cmdp, core
 from pppo_lite.pg import action_tensor, check_vec_env
 from pppo_lite.ppo import clip_surrogate
 from pppo_lite.random_agent import log_batch
@@ -156,8 +156,12 @@ def train(cfg: LagrangianConfig, env=None, progress: bool = False) -> core.Histo
         env = pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)
     obs_space, act_space = check_vec_env(env)
     obs_dim = int(np.prod(obs_space.shape))
-    gamma = float(env.gamma)
-    cost_limit = float(env.cost_limit if cfg.cost_limit is None else cfg.cost_limit)
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
+    env_limit = cmdp.constraint_attr(env, "cost_limit")
+    if env_limit is None and cfg.cost_limit is None:
+        raise TypeError("no cost limit: give cfg.cost_limit or a ConstrainedVectorEnv "
+                        "(pppo_lite.make_vec) with a cost_limit")
+    cost_limit = float(env_limit if cfg.cost_limit is None else cfg.cost_limit)
 
     # softmax for Discrete actions, diagonal Gaussian (log sigma_0 = -0.5) for a 1-d Box
     policy = core.make_policy(obs_space, act_space, cfg.hidden, cfg.activation, "lecun_normal",

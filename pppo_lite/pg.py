@@ -305,7 +305,7 @@ def train(cfg: PGConfig, env=None, progress: bool = False) -> core.History:
     if env is None:
         env = cmdp.make_vec(cfg.env_id, cfg.episodes_per_batch)
     obs_space, act_space = check_vec_env(env, cfg.episodes_per_batch)
-    cost_limit = float(getattr(env, "cost_limit", math.inf))
+    cost_limit = float(cmdp.constraint_attr(env, "cost_limit", math.inf))
     policy, value_fn = build_policy_value(obs_space, act_space, cfg.hidden_sizes, cfg.activation,
                                           gen)
     pi_opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)

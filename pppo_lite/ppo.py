@@ -422,7 +422,7 @@ def train(cfg: PPOConfig, env=None, progress: bool = False,
     agent = ActorCritic(obs_dim, space, cfg.hidden, cfg.activation, gen)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
     collector = core.StepCollector(env, rng)
-    cost_limit = float(getattr(env, "cost_limit", math.inf))
+    cost_limit = float(cmdp.constraint_attr(env, "cost_limit", math.inf))
 
     def act_fn(obs):
         return agent.policy.act(obs.reshape(len(obs), -1), rng)

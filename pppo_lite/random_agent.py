@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import pppo_lite
-from pppo_lite import core
+from pppo_lite import cmdp, core
 from pppo_lite.pg import check_vec_env
 
 __all__ = ["RandomConfig", "train", "log_batch", "uniform_act_fn"]
@@ -105,7 +105,11 @@ def train(cfg: RandomConfig, env=None, progress: bool = False) -> core.History:
     if env is None:
         env = pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)
     _, space = check_vec_env(env)
-    cost_limit = float(env.cost_limit if cfg.cost_limit is None else cfg.cost_limit)
+    env_limit = cmdp.constraint_attr(env, "cost_limit")
+    if env_limit is None and cfg.cost_limit is None:
+        raise TypeError("no cost limit: give cfg.cost_limit or a ConstrainedVectorEnv "
+                        "(pppo_lite.make_vec) with a cost_limit")
+    cost_limit = float(env_limit if cfg.cost_limit is None else cfg.cost_limit)
     act_fn = uniform_act_fn(space, rng)
 
     hist = core.History(meta={"algo": "random", "config": dataclasses.asdict(cfg),
