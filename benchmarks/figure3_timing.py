@@ -17,6 +17,9 @@ and, when run at a smaller budget than the goal's, *projects* the full budget tw
 * ``cap``: each run's measured seconds per environment step times the most steps a full run can
   take (5 episodes x 200 steps per iteration), the same way; an upper bound.
 
+With the full number of iterations but fewer seeds (``--grid-seeds 1``) nothing is projected
+per run: the wall time is multiplied by (5 / seeds), since the runs are independent.
+
 Numbers taken while other heavy jobs run are worthless: run it under ``flock /tmp/pppo_heavy.lock``.
 """
 from __future__ import annotations
@@ -59,6 +62,12 @@ def report(title: str, results, seconds: float, iterations: int, full_iterations
     if iterations == full_iterations and scale == 1.0:
         print(f"full budget: {seconds:.0f} s against the goal {goal_s:.0f} s "
               f"(ratio {seconds / goal_s:.2f}; < 1 meets it)")
+    elif iterations == full_iterations:
+        # every run at its full length, fewer seeds: the runs are independent, so the wall
+        # time scales with their number (up to the last run's tail on the workers)
+        est = scale * seconds
+        print(f"estimated for all seeds: {scale:g} x {seconds:.0f} s = {est:.0f} s against the "
+              f"goal {goal_s:.0f} s (ratio {est / goal_s:.2f}; < 1 meets it)")
     else:
         late, cap = (scale * x for x in projections(results, full_iterations, workers))
         print(f"projected at {full_iterations} iterations: {late:.0f} s (late-rate) to {cap:.0f} s "
