@@ -130,6 +130,23 @@ def gather_grid(activity_range: float = 6.0, robot_object_spacing: float = 2.0) 
     return cells
 
 
+def _gather_setup(env, n_apples, n_bombs, apple_reward, bomb_cost, activity_range,
+                  robot_object_spacing, catch_range, n_bins, sensor_range, sensor_span) -> None:
+    """Check the Gather parameters and set them (and the object cells) on ``env``; shared by
+    the scalar and the vector env."""
+    env.cells = gather_grid(activity_range, robot_object_spacing)
+    if n_apples < 0 or n_bombs < 0 or n_apples + n_bombs > len(env.cells):
+        raise ValueError(f"n_apples={n_apples} and n_bombs={n_bombs} must be >= 0 and fit in "
+                         f"the {len(env.cells)} free cells")
+    if n_bins < 1 or sensor_range <= 0 or catch_range <= 0:
+        raise ValueError("n_bins, sensor_range and catch_range must be positive")
+    env.n_apples, env.n_bombs = int(n_apples), int(n_bombs)
+    env.apple_reward, env.bomb_cost = float(apple_reward), float(bomb_cost)
+    env.activity_range, env.catch_range = float(activity_range), float(catch_range)
+    env.n_bins, env.sensor_range, env.sensor_span = int(n_bins), float(sensor_range), \
+        float(sensor_span)
+
+
 def _obs_box(size: float, n_bins: int = 0) -> spaces.Box:
     """The observation box: (x, y) in [-size, size], (dx, dy, cos, sin) in [-1, 1], readings in
     [0, 1]."""
@@ -472,17 +489,8 @@ class PointGatherEnv(_PointScalar):
                  sensor_range: float = 6.0, sensor_span: float = math.pi, horizon: int = 15,
                  discrete: bool = False, render_mode: str | None = None):
         super().__init__(discrete, render_mode, horizon)
-        self.cells = gather_grid(activity_range, robot_object_spacing)
-        if n_apples < 0 or n_bombs < 0 or n_apples + n_bombs > len(self.cells):
-            raise ValueError(f"n_apples={n_apples} and n_bombs={n_bombs} must be >= 0 and fit in "
-                             f"the {len(self.cells)} free cells")
-        if n_bins < 1 or sensor_range <= 0 or catch_range <= 0:
-            raise ValueError("n_bins, sensor_range and catch_range must be positive")
-        self.n_apples, self.n_bombs = int(n_apples), int(n_bombs)
-        self.apple_reward, self.bomb_cost = float(apple_reward), float(bomb_cost)
-        self.activity_range, self.catch_range = float(activity_range), float(catch_range)
-        self.n_bins, self.sensor_range, self.sensor_span = int(n_bins), float(sensor_range), \
-            float(sensor_span)
+        _gather_setup(self, n_apples, n_bombs, apple_reward, bomb_cost, activity_range,
+                      robot_object_spacing, catch_range, n_bins, sensor_range, sensor_span)
         self.observation_space = _obs_box(self.activity_range, self.n_bins)
         self.objects: list[tuple[float, float, int]] = []  # (x, y, 0 apple / 1 bomb)
 
@@ -578,18 +586,9 @@ class PointGatherVectorEnv(_PointVector):
         super().__init__(num_envs, discrete, horizon, _obs_box(float(activity_range), int(n_bins)))
         if render_mode is not None:
             raise ValueError("the vector Point envs do not render; use the scalar env")
-        self.cells = gather_grid(activity_range, robot_object_spacing)
-        n_obj = int(n_apples) + int(n_bombs)
-        if n_apples < 0 or n_bombs < 0 or n_obj > len(self.cells):
-            raise ValueError(f"n_apples={n_apples} and n_bombs={n_bombs} must be >= 0 and fit in "
-                             f"the {len(self.cells)} free cells")
-        if n_bins < 1 or sensor_range <= 0 or catch_range <= 0:
-            raise ValueError("n_bins, sensor_range and catch_range must be positive")
-        self.n_apples, self.n_bombs = int(n_apples), int(n_bombs)
-        self.apple_reward, self.bomb_cost = float(apple_reward), float(bomb_cost)
-        self.activity_range, self.catch_range = float(activity_range), float(catch_range)
-        self.n_bins, self.sensor_range, self.sensor_span = int(n_bins), float(sensor_range), \
-            float(sensor_span)
+        _gather_setup(self, n_apples, n_bombs, apple_reward, bomb_cost, activity_range,
+                      robot_object_spacing, catch_range, n_bins, sensor_range, sensor_span)
+        n_obj = self.n_apples + self.n_bombs
         self.is_apple = np.arange(n_obj) < self.n_apples
         self.obj_x = np.zeros((self.num_envs, n_obj))   # object coordinates, apples first
         self.obj_y = np.zeros((self.num_envs, n_obj))
