@@ -168,19 +168,7 @@ def explicit_problem(seed=0):
     lr, lc = cpo.cpo_surrogates(policy.log_prob(obs, act), logp_old, adv_r, adv_c, weight)
     g = cpo.flat_grad(lr, params, retain_graph=True)
     b = cpo.flat_grad(lc, params)
-    net = policy.logits_net
-    named = [(n, p.shape) for n, p in net.named_parameters()]
-    logp_all = policy.log_probs(obs).detach()
-
-    def kl(theta):
-        tensors, i = {}, 0
-        for name, shape in named:
-            k = int(np.prod(shape))
-            tensors[name] = theta[i:i + k].view(shape)
-            i += k
-        logp = torch.log_softmax(torch.func.functional_call(net, tensors, (obs,)), dim=-1)
-        return (logp_all.exp() * (logp_all - logp)).sum(-1).mean()
-    h = torch.autograd.functional.hessian(kl, cpo.flat_params(policy))
+    h = cpo.explicit_kl_hessian(policy, obs)
     h = h + DAMPING * torch.eye(h.shape[0], dtype=h.dtype)
     # Put the cost limit where the constraint binds: c = -0.3 of the reach sqrt(2 delta s).
     s = float(b @ torch.linalg.solve(h, b))

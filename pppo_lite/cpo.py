@@ -142,7 +142,8 @@ from pppo_lite import cmdp, core
 from pppo_lite.pg import episode_metrics
 
 __all__ = ["flat_params", "set_flat_params", "flat_grad", "fisher_vector_product",
-           "logits_jacobian", "fisher_vector_product_jacobian", "conjugate_gradient", "CASES",
+           "logits_jacobian", "fisher_vector_product_jacobian", "explicit_kl_hessian",
+           "conjugate_gradient", "CASES",
            "CPOStep", "solve_dual", "solve_dual_hvp",
            "solve_qcqp_cvxpy", "LineSearchResult", "line_search", "cpo_surrogates",
            "cpo_update", "CPOConfig", "train", "DELTA_GRID"]
@@ -257,6 +258,27 @@ def logits_jacobian(net: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor, to
             if l > 0:
                 d = (d @ layers[l].weight) * _ACTIVATION_GRADS[type(acts[l - 1])](a[l]).unsqueeze(1)
         return logits, torch.cat(pieces[::-1], dim=-1)
+
+
+def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    """Return the explicit Hessian of theta -> mean_s KL(pi_k(.|s) || pi_theta(.|s)) at theta_k,
+    the current parameters of a categorical ``policy`` (its ``logits_net``), by
+    ``torch.autograd.functional.hessian``: the Fisher matrix the products above apply without
+    forming it. Cost O(n_params^2); for checks on small nets and for the cvxpy comparison."""
+    net = policy.logits_net
+    named = [(n, p.shape) for n, p in net.named_parameters()]
+    logp_k = policy.log_probs(obs).detach()
+
+    def kl(theta):
+        tensors, i = {}, 0
+        for name, shape in named:
+            k = int(np.prod(shape))
+            tensors[name] = theta[i:i + k].view(shape)
+            i += k
+        logp = torch.log_softmax(torch.func.functional_call(net, tensors, (obs,)), dim=-1)
+        return (logp_k.exp() * (logp_k - logp)).sum(-1).mean()
+
+    return torch.autograd.functional.hessian(kl, flat_params(policy))
 
 
 def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0

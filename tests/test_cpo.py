@@ -19,7 +19,7 @@ from gymnasium import spaces
 
 import pppo_lite
 from pppo_lite import core, cpo
-from pppo_lite.cpo import (CASES, CPOConfig, conjugate_gradient, cpo_surrogates,
+from pppo_lite.cpo import (CASES, CPOConfig, conjugate_gradient, cpo_surrogates, explicit_kl_hessian,
                            fisher_vector_product, flat_params, line_search, set_flat_params,
                            solve_dual, solve_dual_hvp, solve_qcqp_cvxpy)
 
@@ -166,24 +166,6 @@ def tiny_policy(seed=0, hidden=3, dtype=torch.float64):
                                              output_gain=10.0)).to(dtype)
     obs = torch.randn(50, 4, generator=gen, dtype=dtype)
     return policy, obs
-
-
-def explicit_kl_hessian(policy, obs):
-    """The Hessian of theta -> mean KL(pi_k || pi_theta) at theta_k, by torch.autograd.functional."""
-    net = policy.logits_net
-    named = [(n, p.shape) for n, p in net.named_parameters()]
-    logp_old = policy.log_probs(obs).detach()
-
-    def kl(theta):
-        tensors, i = {}, 0
-        for name, shape in named:
-            k = int(np.prod(shape))
-            tensors[name] = theta[i:i + k].view(shape)
-            i += k
-        logp = torch.log_softmax(torch.func.functional_call(net, tensors, (obs,)), dim=-1)
-        return (logp_old.exp() * (logp_old - logp)).sum(-1).mean()
-
-    return torch.autograd.functional.hessian(kl, flat_params(policy))
 
 
 def test_fisher_vector_product_matches_explicit_kl_hessian():
