@@ -143,6 +143,21 @@ class PPPOConfig:
     pi_k, and a projection or a fallback along a large, noisy g_C can otherwise leave that
     region in one step. Shrinking towards theta_k keeps a step inside the half-space when
     theta_k is inside (convexity). Typical 0.005-0.05."""
+    entropy_coef: float = 0.0
+    """c_2: add c_2 times the mean policy entropy to the PPO-clip objective of the safe branch
+    (Schulman et al. 2017, Eq. 9; 0: none, the report). Typical 0-0.01."""
+    cost_recovery: float = 1.0
+    """rho: when the batch is safe (J[C] <= C_max) but already above the projection's target
+    (C_max less the margins), the projection asks the step to close only the fraction rho of
+    the gap J[C] - target, i.e. it projects onto J[C] + d^T g_C <= J[C] - rho (J[C] - target).
+    1 is the plain target (the report: no margin, so the gap is never positive while safe);
+    0 only removes predicted increases. The gap is mostly the noise of a 5-episode J[C], and
+    closing all of it in one step along -g_C tends to buy the cost with the return (the
+    cheapest way to cut the cost of CartPoleLeft is to fall over sooner). In [0, 1]."""
+    cost_deadband: float = 0.0
+    """b: the part of the gap J[C] - target (see ``cost_recovery``) that is never asked for: the
+    projection's target becomes J[C] - rho max(J[C] - target - b, 0), so a safe batch up to b
+    above the target only forbids a predicted increase (0: the plain target). Typical 0-0.3 C_max."""
     anneal_lr: bool = False
     """Decay the Adam learning rate gamma_p linearly to 0 over the ``n_iters`` iterations (as
     PPO implementations usually do; the report keeps it fixed). Smaller late steps keep a solved
@@ -173,6 +188,15 @@ class PPPOConfig:
             core.check_positive(name, getattr(self, name))
         core.check_unit_interval("lam", self.lam)
         core.check_unit_interval("cost_lam", self.cost_lam)
+        core.check_unit_interval("cost_recovery", self.cost_recovery)
+        if not isinstance(self.cost_deadband, (int, float)) \
+                or not math.isfinite(self.cost_deadband) or self.cost_deadband < 0:
+            raise ValueError(f"cost_deadband must be a non-negative number, "
+                             f"got {self.cost_deadband!r}")
+        if not isinstance(self.entropy_coef, (int, float)) \
+                or not math.isfinite(self.entropy_coef) or self.entropy_coef < 0:
+            raise ValueError(f"entropy_coef must be a non-negative number, "
+                             f"got {self.entropy_coef!r}")
         if self.cost_adv not in _COST_ADVS:
             raise ValueError(f"cost_adv must be one of {_COST_ADVS}, got {self.cost_adv!r}")
         if self.projection not in _PROJECTIONS:
@@ -627,6 +651,9 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
     J_c = data.cost_return
     se = data.cost_return_se if cost_se is None else float(cost_se)
     target = max(cost_limit - cfg.cost_margin - cfg.cost_margin_se * se, 0.0)
+    if safe and J_c > target and (cfg.cost_recovery < 1 or cfg.cost_deadband > 0):
+        # close only part of the gap to the target: rho of what lies beyond the dead band
+        target = J_c - cfg.cost_recovery * max(J_c - target - cfg.cost_deadband, 0.0)
     info = dict(safe=float(safe), target=target, projected=0.0, proj_length=0.0,
                 fallback=0.0, entropy=float(_entropy(dist_k, agent.continuous)),
                 clip_frac=math.nan, approx_kl=math.nan, surrogate=math.nan)
@@ -635,12 +662,18 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
         if cfg.projection == "kl":
             direction = kl_direction(agent, data.obs, cost_grad, cfg.kl_damping, cfg.cg_iters,
                                      dist_k=dist_k)
-        logp = logp_k
+        logp, dist = logp_k, dist_graph
         for step in range(cfg.policy_iters):                        # PPO-clip with Adam
             if step > 0:
-                logp = agent.policy.log_prob(data.obs, data.act)
+                if cfg.entropy_coef > 0:
+                    logp, dist = agent.log_prob_and_dist(data.obs, data.act)
+                else:
+                    logp = agent.policy.log_prob(data.obs, data.act)
             obj, clip_info = clip_surrogate(logp, data.logp_old, data.adv, cfg.clip_eps)
-            loss = core.check_finite("PPO-clip loss", -obj, iteration)
+            loss = -obj
+            if cfg.entropy_coef > 0:
+                loss = loss - cfg.entropy_coef * _entropy(dist, agent.continuous)
+            loss = core.check_finite("PPO-clip loss", loss, iteration)
             policy_opt.zero_grad(set_to_none=True)
             loss.backward()
             policy_opt.step()

@@ -230,6 +230,48 @@ def test_margins_lower_the_projection_target_and_the_cap_keeps_it_inside():
                           data.cost_return) <= data.cost_return + 0.01 + 1e-6
 
 
+@pytest.mark.parametrize("rho, band", [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (1.0, 0.15),
+                                       (0.5, 0.15), (1.0, 0.5)])
+def test_cost_recovery_closes_only_part_of_the_gap_to_the_target(rho, band):
+    # safe (J < C_max) but 0.2 above the target C_max - margin: rho of the gap beyond the band
+    env = ChainCMDP(500, horizon=3, rew=(0.0, 1.0), cost=(0.0, 1.0), gamma=1.0)
+    cfg = PPPOConfig(policy_iters=10, policy_lr=0.05, cost_margin=0.3, cost_recovery=rho,
+                     cost_deadband=band)
+    agent, data, info = _iteration(env, cfg, lambda d: d.cost_return + 0.1)
+    J = data.cost_return
+    want = J - rho * max(0.2 - band, 0.0)                   # the plain target is J + 0.1 - 0.3
+    assert info["safe"] == 1 and info["projected"] == 1
+    assert info["target"] == pytest.approx(want)
+    assert info["pred_next_disc_cost"] == pytest.approx(want, abs=1e-4)
+    # below the target nothing changes: the target is C_max - margin whatever rho is
+    cfg = dataclasses.replace(cfg, cost_margin=0.05)
+    _, data, info = _iteration(env, cfg, lambda d: d.cost_return + 0.1)
+    assert info["target"] == pytest.approx(data.cost_return + 0.05)
+
+
+def test_entropy_bonus_adds_its_gradient_to_the_ppo_step():
+    # one plain SGD step from theta_k, where the ratio is 1: the step is lr times the gradient
+    # of mean(A log pi) + c H, the entropy from torch.distributions (an independent reference)
+    env = ChainCMDP(200, horizon=3, rew=(0.0, 1.0), cost=(0.0, 1.0), gamma=1.0)
+    steps = {}
+    for c in (0.0, 0.5):
+        cfg = PPPOConfig(policy_iters=1, projection="none", entropy_coef=c)
+        agent = chain_agent(seed=0, env=env)
+        rng, _ = core.make_generators(0)
+        batch = core.collect_episodes(env, lambda o: agent.policy.act(o, rng), rng)
+        data = prepare_batch(agent, batch, env.gamma, cfg)
+        params = agent.policy_parameters()
+        logits = agent.policy.logits(data.obs)
+        dist = torch.distributions.Categorical(logits=logits)
+        ref = (data.adv * dist.log_prob(data.act)).mean() + c * dist.entropy().mean()
+        want = 0.1 * flat_grad(ref, params)
+        opt = torch.optim.SGD(params, lr=0.1)
+        info = pppo.pppo_iteration(agent, opt, None, data, data.cost_return + 10, cfg)
+        steps[c] = info["theta_new"] - info["theta_k"]
+        torch.testing.assert_close(steps[c], want, rtol=1e-4, atol=1e-6)
+    assert float(torch.linalg.vector_norm(steps[0.5] - steps[0.0])) > 1e-3
+
+
 def test_reanchoring_at_each_iterate_would_break_the_constraint():
     """The report's bug, for contrast: projecting each inner step onto the half-space anchored at
     the previous iterate lets the total step exceed the budget measured from theta_k."""
@@ -326,7 +368,10 @@ def test_config_rejects_bad_values():
                     (dict(lam=1.5), "lam"), (dict(policy_iters=0), "policy_iters"),
                     (dict(projection="l1"), "projection"), (dict(cost_adv="mc"), "cost_adv"),
                     (dict(cost_limit=-1.0), "cost_limit"), (dict(seed=-1), "seed"),
-                    (dict(cost_margin=-1), "cost_margin"), (dict(episodes_per_batch=0), "episodes")]:
+                    (dict(cost_margin=-1), "cost_margin"), (dict(episodes_per_batch=0), "episodes"),
+                    (dict(cost_recovery=1.5), "cost_recovery"),
+                    (dict(entropy_coef=-0.1), "entropy_coef"),
+                    (dict(cost_deadband=-1.0), "cost_deadband")]:
         with pytest.raises(ValueError, match=msg):
             PPPOConfig(**kw)
     with pytest.raises(TypeError, match="PPPOConfig"):
