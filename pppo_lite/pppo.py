@@ -21,11 +21,14 @@ After collecting whole episodes with pi_{theta_k}, PPPO
    the report's gamma_s);                                                           (Eq. P3)
 4. fits the value function(s) by gradient descent (the report's gamma_v).
 
-Two optional safeguards (not in the report; on in :data:`TUNED_PRESET`): a trust region on the
+Optional safeguards (not in the report; on in :data:`TUNED_PRESET`): a trust region on the
 whole update, mean_s KL(pi_k || pi_{k+1}) <= ``max_kl``, enforced by halving the step towards
 theta_k (the first-order model of Eq. P1 only holds near pi_k), and a projection target
 C_max - ``cost_margin`` - z SE with the standard error of J[C] pooled over the last
-``cost_se_window`` batches.
+``cost_se_window`` batches. Two more, off in every preset, limit what that lowered target asks
+of a batch that is safe but already above it: only the part of the gap beyond a dead band
+``cost_deadband``, times ``cost_recovery``; within the band the projection only forbids a
+predicted increase. They change the target of Eq. (P1), never the projection itself.
 
 Actions: a ``Discrete`` space gets the report's softmax head; a 1-d ``Box`` (the Point robot
 tasks) a Gaussian head with a state-independent log sigma on the same shared layer
@@ -240,7 +243,13 @@ REPORT_PRESET = PPPOConfig()
 #: seeds late in training); ``max_kl`` 0.02 (a trust region on the whole update: the collapses and
 #: most violations followed projections or fallbacks with a KL of 0.05-0.27 from pi_k, where the
 #: predicted J[C] was off by 100); ``max_step`` 0.5; ``anneal_lr`` (gamma_p decays linearly to 0,
-#: so late steps are small); ``n_iters`` 400.
+#: so late steps are small); ``n_iters`` 400. Tried and not adopted (``benchmarks/pppo_goal.py``,
+#: seeds solved and kept): ``cost_deadband`` 20 with ``cost_margin`` 40 (the projection asks a safe
+#: batch above the target only for the part of the gap beyond 20; this fixes seed 2's decay) gave
+#: 4/5 of seeds 0-4 at 400 iterations, 3/5 at 800, 2/5 of seeds 5-9 at 400 and 1/5 at 800 (this
+#: preset: 4/5, 1/5, 4/5); ``cost_recovery`` 0 (no cut asked at all) kept the return of all four
+#: seeds tried but violated in 3-6 of 400 iterations; on seeds 2 and 8, ``entropy_coef`` 0.01
+#: fixed 8 but not 2, and 10 episodes per batch, ``cost_adv="rtg"`` or ``max_kl`` 0.01 neither.
 TUNED_PRESET = PPPOConfig(n_iters=400, policy_lr=0.01, cost_margin=30.0, cost_margin_se=2.33,
                           cost_se_window=5, max_kl=0.02, max_step=0.5, anneal_lr=True)
 #: PPPO on continuous actions, for ``benchmarks/pppo_circle.py``: the CPO paper's Circle task on
@@ -635,6 +644,9 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
     gradient-descent steps of the value fit (skipped when ``value_opt`` is None).
     ``cost_se`` is the standard error the ``cost_margin_se`` margin uses (None: the batch's own,
     ``data.cost_return_se``; :func:`train` passes the one pooled over ``cfg.cost_se_window``).
+    The projection's target is C_max - margin, raised for a safe batch above it to
+    J[C] - ``cost_recovery`` max(J[C] - (C_max - margin) - ``cost_deadband``, 0) (logged as
+    ``target``).
 
     Returns a dict with ``theta_k``, ``theta_ppo`` (after the PPO steps, = theta_k when unsafe),
     ``theta_new``, ``cost_grad`` (tensors) and the scalars logged in History.
