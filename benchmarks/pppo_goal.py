@@ -14,10 +14,13 @@ Goal: all 5 seeds solved and kept, and a median wall time to the first solving i
 20 s (``wall_time`` of History, on this machine, one torch thread).
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned|report]
-[--seeds 0 1 2 3 4] [--iters N [N ...]] [--projection l2|kl|none]``. ``--preset report`` runs the report's hyperparameters;
-several ``--iters`` check that the goal holds at each budget (e.g. ``--iters 400 800``).
+[--seeds 0 1 2 3 4] [--iters N [N ...]] [--projection l2|kl|none] [--set FIELD=VALUE ...]``.
+``--preset report`` runs the report's hyperparameters; several ``--iters`` check that the goal
+holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig fields of the
+preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
 """
 import argparse
+import ast
 import dataclasses
 import statistics
 import time
@@ -27,9 +30,11 @@ from pppo_lite import pppo
 PRESETS = {"tuned": pppo.TUNED_PRESET, "report": pppo.REPORT_PRESET}
 
 
-def configure(base, iters=None, projection=None):
-    """Return (``base`` with the given budget and projection, the fields where it differs from
-    the report's preset); ``benchmarks/pppo_circle.py`` uses it too."""
+def configure(base, iters=None, projection=None, overrides=None):
+    """Return (``base`` with the given budget, projection and field ``overrides``, the fields
+    where it differs from the report's preset); ``benchmarks/pppo_circle.py`` uses it too."""
+    if overrides:
+        base = dataclasses.replace(base, **overrides)
     if iters is not None:
         base = dataclasses.replace(base, n_iters=iters)
     if projection is not None:
@@ -39,8 +44,8 @@ def configure(base, iters=None, projection=None):
     return base, changed
 
 
-def run(preset: str, seeds, iters=None, projection=None):
-    base, changed = configure(PRESETS[preset], iters, projection)
+def run(preset: str, seeds, iters=None, projection=None, overrides=None):
+    base, changed = configure(PRESETS[preset], iters, projection, overrides)
     print(f"preset {preset!r}; differs from the report's in: {changed or 'nothing'}")
     rows = []
     for seed in seeds:
@@ -77,8 +82,11 @@ def main(argv=None):
                    help="override the projection (the KL-metric one: kl)")
     p.add_argument("--iters", type=int, nargs="+", default=[None],
                    help="override n_iters (several: one run of every seed per budget)")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="PPPOConfig overrides of the preset, e.g. cost_deadband=20.0 (Python literals)")
     args = p.parse_args(argv)
-    met = [run(args.preset, args.seeds, n, args.projection) for n in args.iters]
+    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    met = [run(args.preset, args.seeds, n, args.projection, overrides) for n in args.iters]
     return 0 if all(met) else 1
 
 
