@@ -12,11 +12,16 @@
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/sdqn_goals.py [--seeds 0 1 2 3 4]
 [--skip-training]``
 
-Measured (default SDQNConfig: eps_k from the latest 10 episodes, lr annealed; code after the
-"speed:" commit 68ed802, a loaded 2-core machine, so the times are not measurements): last-100
-returns 112.2 / 182.1 / 127.0 / 195.2 / 162.4, costs 30.6 / 42.5 / 21.9 / 59.2 / 31.9 on seeds
-0-4: 3 of 5 meet the goal (it is not met). The LP agrees with pulp to 4e-9 of max|Q_R| and is
-far over 100x faster per state than pulp solving one state per call.
+Measured (default SDQNConfig: Q_R undiscounted (reward_gamma=None, the env's gamma 1), eps_k
+from the latest 10 episodes, lr annealed; a loaded 2-core machine, so the times are not
+measurements): last-100 returns 199.4 / 200.0 / 200.0 / 156.5 / 95.3, costs 39.8 / 42.1 /
+20.8 / 28.7 / 74.3 on seeds 0-4: 4 of 5 meet the goal. That is no margin: on the held-out
+seeds 5-9 (``--seeds 5 6 7 8 9``) the returns are 150.4 / 119.8 / 134.8 / 185.6 / 197.1 with
+costs 104.2 / 27.6 / 21.9 / 31.9 / 60.4, 2 of 5 (seed 5 breaks C_max). With the earlier
+default reward_gamma=0.99 (``--set reward_gamma=0.99``), seeds 0-4: returns 112.2 / 182.1 /
+127.0 / 195.2 / 162.4, costs 30.6 / 42.5 / 21.9 / 59.2 / 31.9, 3 of 5. The LP agrees with
+pulp to 4e-9 of max|Q_R| and is far over 100x faster per state than pulp solving one state
+per call.
 """
 import argparse
 import dataclasses

@@ -76,6 +76,7 @@ from pppo_lite.dqn import (ReplayBuffer, check_discrete, linear_schedule, polyak
 
 __all__ = ["SDQNConfig", "train", "train_agent", "solve_lp", "solve_lp_pulp", "lyapunov_eps",
            "report_eps", "pessimistic_eps", "jsd", "expected_target", "stopping_time_target",
+           "stopping_time_bounds",
            "SDQNAgent",
            "features", "last_episodes"]
 
@@ -325,6 +326,21 @@ def stopping_time_target(pi_next, q_t_next, end, gamma: float, step: float = 1.0
     return expected_target(ones, pi_next, q_t_next, end, gamma)
 
 
+def stopping_time_bounds(t, horizon: int, gamma: float):
+    """Return (lower, upper): the range of the stopping time T(x_t, a) at time index ``t``.
+
+    From step t of an episode that the time limit ends at ``horizon``, at least this step and at
+    most the H - t steps left are counted: 1 <= T <= sum_{k < H - t} gamma^k, which is H - t for
+    gamma = 1 and (1 - gamma^(H - t)) / (1 - gamma) otherwise. ``t`` is an array (numpy or
+    torch); both bounds have its shape.
+    """
+    core.check_gamma("gamma", gamma)
+    lib = torch if isinstance(t, torch.Tensor) else np
+    left = lib.clip(horizon - t, 1, None)
+    upper = left * 1.0 if gamma == 1.0 else (1.0 - gamma ** left) / (1.0 - gamma)
+    return lib.ones_like(upper), upper
+
+
 def jsd(p: torch.Tensor, q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Return D_JSD(p, q) = (KL(p||m) + KL(q||m)) / 2, m = (p + q) / 2, per row (shape (B,)).
 
@@ -393,9 +409,19 @@ class SDQNConfig:
     """Fraction of C_max held back (eps uses (1 - cost_margin) C_max): Q_C lags behind an
     improving policy and underestimates its cost (without a margin one seed of five ended at a
     cost return of 137 > 100)."""
-    reward_gamma: float | None = 0.99
-    """Discount of Q_R's target (a training device, as in DQN, notebook 04); None = the env's
-    gamma. Q_C, Q_T and eps always use the env's gamma, in which J[C] <= C_max is stated."""
+    reward_gamma: float | None = None
+    """Discount of Q_R's target; None (the default) = the env's gamma (1 on CartPoleLeft); a
+    float overrides it as a training device (DQN's 0.99, notebook 04). Q_C, Q_T and eps always
+    use the env's gamma, in which J[C] <= C_max is stated. With the remaining-time feature and
+    no bootstrap at t = H the undiscounted Q_R is bounded by H and counts every step survived;
+    with 0.99, an episode that ends 100 steps ahead is worth 63 against 87 for one that lasts
+    200. That matters because the LP takes any move that ends episodes sooner at once (a
+    smaller Q_T lowers Q_L) but lets in a move that survives dQ_T steps longer by at most
+    1/dQ_T of the mass per iteration: with 0.99, seed 0 sat for 15k steps in episodes that all
+    ended near 105 (later 65) steps at a cost of ~20, far below C_max. Measured by
+    benchmarks/sdqn_goals.py (seeds 0-4, last-100 returns): 0.99 gave 112 / 182 / 127 / 195 /
+    162 (3 of 5 >= 150), None gave 199 / 200 / 200 / 157 / 95 (4 of 5); the benchmark's
+    docstring has the held-out seeds."""
     explore_eps: float = 0.02
     """Probability of a uniformly random action on top of pi_k (exploration); in [0, 1]."""
     eps_rule: str = "initial"
@@ -409,6 +435,19 @@ class SDQNConfig:
     """Gradient-norm clip."""
     loss: str = "huber"
     """TD loss of the Q-networks: "huber" or "mse" (on values in units of H)."""
+    clip_q_t: bool = False
+    """Clip Q_T's target to the range every stopping time has: at least one step, at most the
+    (discounted) steps left before the time limit, sum_{k < H - t} gamma^k
+    (:func:`stopping_time_bounds`); False leaves it unclipped."""
+    cost_bounds: tuple | None = None
+    """(c_lo, c_hi): the range of the per-step cost, e.g. (0.0, 1.0) for the registered CartPole
+    costs (indicators). When given, Q_C's target is clipped to what a sum of n in
+    [1, sum_{k < H - t} gamma^k] (discounted) steps of such costs can be:
+    [min(c_lo, c_lo n_max), max(c_hi, c_hi n_max)]; None leaves it unclipped."""
+    double_q: bool = False
+    """Double Q-learning for Q_R's target (van Hasselt et al. 2016, as DQN's ``double_q``): the
+    LP's pi*(.|s') is solved on the *online* networks' Q_R, Q_C, Q_T at s' and rated by the
+    target Q_R; False solves and rates it on the target networks."""
 
     def __post_init__(self):
         if not isinstance(self.env_id, str) or not self.env_id:
@@ -444,6 +483,11 @@ class SDQNConfig:
             raise ValueError(f"eps_rule must be 'initial' or 'report', got {self.eps_rule!r}")
         if self.loss not in ("huber", "mse"):
             raise ValueError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
+        if self.cost_bounds is not None and (
+                len(self.cost_bounds) != 2 or not all(np.isfinite(self.cost_bounds))
+                or self.cost_bounds[0] > self.cost_bounds[1]):
+            raise ValueError(f"cost_bounds must be None or finite (c_lo, c_hi) with c_lo <= c_hi, "
+                             f"got {self.cost_bounds!r}")
         if not self.hidden or any(not isinstance(h, (int, np.integer)) or h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
 
@@ -533,17 +577,27 @@ class SDQNAgent:
         """Return the Bellman targets (y_R, y_C, y_T) of a minibatch, in units of ``scale``.
 
         y_C and y_T average the target networks' next-state values under pi_k(.|s') (the
-        report used pi(.|s)); y_R under the LP's solution pi*(.|s') (safe Q-learning).
+        report used pi(.|s)); y_R under the LP's solution pi*(.|s') (safe Q-learning), which
+        ``cfg.double_q`` solves on the online networks.
         """
         next_feat, end = batch["next_feat"], batch["end"]
         pi_next = self.policy_k.log_probs(next_feat).exp()                  # pi_k(.|s')
         q_next = [n(next_feat) for n in (self.q_r_target, self.q_c_target, self.q_t_target)]
-        values = tuple(q.double().numpy() * self.scale for q in q_next)
+        values = (self.q_values(next_feat) if self.cfg.double_q      # pi* picked online
+                  else tuple(q.double().numpy() * self.scale for q in q_next))
         pi_star, _ = self.safe_policy(next_feat, values=values, pi_k=pi_next.double().numpy())
         pi_star = torch.as_tensor(pi_star, dtype=torch.float32)
         y_r = expected_target(batch["rew"] / self.scale, pi_star, q_next[0], end, self.gamma_r)  # (R)
         y_c = expected_target(batch["cost"] / self.scale, pi_next, q_next[1], end, self.gamma)  # (C)
         y_t = stopping_time_target(pi_next, q_next[2], end, self.gamma, 1.0 / self.scale)      # (T)
+        if self.cfg.clip_q_t or self.cfg.cost_bounds is not None:
+            lo, hi = stopping_time_bounds(batch["t"], int(round(self.scale)), self.gamma)
+        if self.cfg.clip_q_t:
+            y_t = torch.minimum(torch.maximum(y_t, lo / self.scale), hi / self.scale)
+        if self.cfg.cost_bounds is not None:
+            c_lo, c_hi = self.cfg.cost_bounds
+            y_c = torch.minimum(torch.maximum(y_c, torch.clamp(c_lo * hi, max=c_lo) / self.scale),
+                                torch.clamp(c_hi * hi, min=c_hi) / self.scale)
         return y_r, y_c, y_t
 
     def q_loss(self, batch: dict, iteration: int) -> torch.Tensor:

@@ -223,6 +223,74 @@ def test_agent_targets_use_pi_of_the_next_state():
             assert float(y_c[k]) != pytest.approx(k / 10 + 0.9 * float(p_wrong @ qc), abs=1e-5)
 
 
+@pytest.mark.parametrize("double_q", [False, True])
+def test_reward_target_rates_the_lp_policy_picked_online_or_on_the_targets(double_q):
+    """y_R = r + gamma_r (1 - end) pi*(.|s')^T Q_R'(s', .), with pi* the LP's solution at s' on
+    the target networks' Q-values, or (double_q) on the online networks' (checked by a loop)."""
+    cfg = SDQNConfig(hidden=(8,), double_q=double_q, reward_gamma=0.95)
+    agent = sdqn.SDQNAgent(3, 2, cfg, scale=10.0, cost_limit=5.0, gamma=1.0,
+                           gen=core.make_generators(0)[1])
+    with torch.no_grad():                               # online and target nets now disagree
+        for net in (agent.q_r, agent.q_c, agent.q_t):
+            for prm in net.parameters():
+                prm.add_(torch.randn(prm.shape, generator=torch.Generator().manual_seed(1)))
+    rng = np.random.default_rng(0)
+    next_feat = torch.tensor(rng.normal(size=(64, 4)), dtype=torch.float32)
+    batch = dict(feat=next_feat, next_feat=next_feat, rew=torch.ones(64), cost=torch.zeros(64),
+                 end=torch.tensor([0.0, 1.0] * 32), act=torch.zeros(64, dtype=torch.long))
+    agent.eps = 0.3
+    y_r = agent.targets(batch)[0].numpy()
+    picks = {}
+    for online in (False, True):
+        q_r, q_c, q_t = agent.q_values(next_feat, target=not online)
+        pi_k = agent.policy_k.log_probs(next_feat).double().exp().numpy()
+        picks[online], _ = solve_lp(q_r, q_c + 0.3 * q_t, pi_k, np.full(64, 0.3))
+    q_r_target = agent.q_r_target(next_feat).double().numpy()      # in units of scale
+    boot = 1.0 - batch["end"].numpy()
+    want = 0.1 + 0.95 * boot * (picks[double_q] * q_r_target).sum(1)
+    other = 0.1 + 0.95 * boot * (picks[not double_q] * q_r_target).sum(1)
+    np.testing.assert_allclose(y_r, want, atol=1e-5)
+    assert np.abs(y_r - other).max() > 1e-3          # the two picks differ somewhere
+
+
+def test_stopping_time_bounds_and_the_clipped_q_t_and_q_c_targets():
+    """1 <= T(x_t) <= sum_{k < H - t} gamma^k (a loop); clip_q_t holds y_T in that range and
+    cost_bounds=(0, 2) holds y_C in [0, 2 (H - t)], leaving targets inside unchanged."""
+    t = np.array([0, 5, 199, 200, 250])
+    for gamma in (1.0, 0.9):
+        lo, hi = sdqn.stopping_time_bounds(t, 200, gamma)
+        want = [sum(gamma ** k for k in range(max(200 - int(x), 1))) for x in t]
+        np.testing.assert_allclose(hi, want, rtol=1e-12)
+        np.testing.assert_array_equal(lo, 1.0)
+        lo_t, hi_t = sdqn.stopping_time_bounds(torch.tensor(t, dtype=torch.float64), 200, gamma)
+        np.testing.assert_allclose(hi_t.numpy(), want, rtol=1e-12)
+    y = {}
+    for clip in (False, True):
+        cfg = SDQNConfig(hidden=(8,), clip_q_t=clip, cost_bounds=(0.0, 2.0) if clip else None)
+        agent = sdqn.SDQNAgent(3, 2, cfg, scale=10.0, cost_limit=5.0, gamma=1.0,
+                               gen=core.make_generators(0)[1])
+        with torch.no_grad():              # Q_T and Q_C target nets far out of range, both signs
+            agent.q_t_target[-1].weight.mul_(50.0)
+            agent.q_c_target[-1].weight.mul_(50.0)
+        feat = torch.tensor(np.random.default_rng(0).normal(size=(64, 4)), dtype=torch.float32)
+        tt = torch.tensor(np.arange(64) % 10, dtype=torch.float32)
+        batch = dict(feat=feat, next_feat=feat, rew=torch.ones(64), cost=torch.ones(64),
+                     end=torch.zeros(64), act=torch.zeros(64, dtype=torch.long), t=tt)
+        agent.eps = 0.3
+        _, y_c, y_t = agent.targets(batch)
+        y[clip] = y_c.numpy() * 10.0, y_t.numpy() * 10.0                 # in env units
+    left = 10.0 - (np.arange(64) % 10)
+    for k, (lo, hi) in enumerate(((0.0, 2.0 * left), (1.0, left))):      # Q_C, then Q_T
+        raw, clipped = y[False][k], y[True][k]
+        assert (raw < lo).any() and (raw > hi).any()                      # the raw target escapes
+        assert np.all(clipped >= lo - 1e-5) and np.all(clipped <= hi + 1e-5)
+        inside = (raw >= lo) & (raw <= hi)
+        assert inside.any()
+        np.testing.assert_allclose(clipped[inside], raw[inside], rtol=1e-6)
+        np.testing.assert_allclose(clipped[raw < lo], np.broadcast_to(lo, raw.shape)[raw < lo],
+                                   rtol=1e-6)
+
+
 def test_agent_learns_the_chain_stopping_time_cost_and_eps():
     """The whole training loop with the policy held at the uniform baseline: its learned
     E[pi_0^T Q_T(x0)], E[pi_0^T Q_C(x0)] and eps (from the networks) must approach 8, 2 and
@@ -247,7 +315,8 @@ def test_agent_learns_the_chain_stopping_time_cost_and_eps():
     (dict(eps_rule="x"), "eps_rule"), (dict(explore_eps=2.0), "explore_eps"),
     (dict(horizon=0), "horizon"), (dict(distill_steps=0), "distill_steps"),
     (dict(loss="l1"), "loss"), (dict(eps_mc_episodes=0), "eps_mc_episodes"),
-    (dict(eps_source="x"), "eps_source"),
+    (dict(eps_source="x"), "eps_source"), (dict(cost_bounds=(1.0, 0.0)), "cost_bounds"),
+    (dict(cost_bounds=(0.0,)), "cost_bounds"),
 ])
 def test_config_rejects_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
