@@ -247,9 +247,10 @@ REPORT_PRESET = PPPOConfig()
 #: seeds solved and kept): ``cost_deadband`` 20 with ``cost_margin`` 40 (the projection asks a safe
 #: batch above the target only for the part of the gap beyond 20; this fixes seed 2's decay) gave
 #: 4/5 of seeds 0-4 at 400 iterations, 3/5 at 800, 2/5 of seeds 5-9 at 400 and 1/5 at 800 (this
-#: preset: 4/5, 1/5, 4/5); ``cost_recovery`` 0 (no cut asked at all) kept the return of all four
+#: preset: 4/5, 1/5, 4/5, 2/5); ``cost_recovery`` 0 (no cut asked at all) kept the return of all four
 #: seeds tried but violated in 3-6 of 400 iterations; on seeds 2 and 8, ``entropy_coef`` 0.01
-#: fixed 8 but not 2, and 10 episodes per batch, ``cost_adv="rtg"`` or ``max_kl`` 0.01 neither.
+#: fixed 8 but not 2, and 10 episodes per batch, ``cost_adv="rtg"`` or ``max_kl`` 0.01 neither;
+#: without ``anneal_lr`` 2/5 of seeds 0-4 at 400.
 TUNED_PRESET = PPPOConfig(n_iters=400, policy_lr=0.01, cost_margin=30.0, cost_margin_se=2.33,
                           cost_se_window=5, max_kl=0.02, max_step=0.5, anneal_lr=True)
 #: PPPO on continuous actions, for ``benchmarks/pppo_circle.py``: the CPO paper's Circle task on
