@@ -65,7 +65,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pppo_lite import core
+from pppo_lite import cmdp, core
 from pppo_lite.cpo import (conjugate_gradient, fisher_vector_product, flat_grad, flat_params,
                            set_flat_params)
 from pppo_lite.ppo import clip_surrogate
@@ -807,9 +807,9 @@ def train(cfg: PPPOConfig, env=None, progress: bool = False, return_agent: bool 
     if env is None:
         import pppo_lite
         env = pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)
-    gamma = float(getattr(env, "gamma", 1.0))
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
     cost_limit = float(cfg.cost_limit if cfg.cost_limit is not None
-                       else getattr(env, "cost_limit", math.nan))
+                       else cmdp.constraint_attr(env, "cost_limit", math.nan))
     if not math.isfinite(cost_limit) or cost_limit < 0:
         raise ValueError("no cost limit: give cfg.cost_limit or an env with a cost_limit")
     agent = make_agent(env, cfg, gen)
