@@ -666,8 +666,11 @@ def train_agent(cfg: SDQNConfig, env=None, progress: bool = False):
     n_act = check_discrete(env.single_action_space, "sDQN")
     obs_dim = int(np.prod(env.single_observation_space.shape))
     horizon = cfg.horizon or cmdp.spec_of(cfg.env_id).horizon
-    gamma = float(getattr(env, "gamma", 1.0))
-    cost_limit = float(getattr(env, "cost_limit"))
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
+    cost_limit = cmdp.constraint_attr(env, "cost_limit")
+    if cost_limit is None:
+        raise TypeError("sDQN needs a cost limit: give a ConstrainedVectorEnv (pppo_lite.make_vec)")
+    cost_limit = float(cost_limit)
     agent = SDQNAgent(obs_dim, n_act, cfg, horizon, cost_limit, gamma, gen)
     q_params = [p for n in (agent.q_r, agent.q_c, agent.q_t) for p in n.parameters()]
     q_opt = torch.optim.Adam(q_params, lr=cfg.lr, foreach=True)

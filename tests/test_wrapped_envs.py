@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import pppo_lite
-from pppo_lite import a2c, cmdp, cpo, dqn, lagrangian, pg, ppo, pppo, random_agent
+from pppo_lite import a2c, cmdp, cpo, dqn, lagrangian, pg, ppo, pppo, random_agent, sdqn
 
 ENV = "pppo_lite/CartPoleLeft-v0"
 LIMIT = 0.5   # far under CartPoleLeft's usual costs: a lost C_max shows in the violation column
@@ -44,6 +44,7 @@ CASES = [
     (cpo, cpo.CPOConfig(env_id=ENV, iterations=2), 5),
     (pppo, pppo.PPPOConfig(env_id=ENV, n_iters=3), 5),
     (dqn, dqn.DQNConfig(env_id=ENV, total_steps=400, learning_starts=100), None),
+    (sdqn, sdqn.SDQNConfig(env_id=ENV, total_steps=800, learning_starts=100, baseline_steps=200), None),
 ]
 
 
