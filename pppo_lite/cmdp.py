@@ -60,6 +60,7 @@ __all__ = [
     "spec_of",
     "CMDPSpec",
     "constraint_attr",
+    "cost_limit_of",
 ]
 
 CostFn = Callable[[Any, Any, Any, dict], float]
@@ -82,6 +83,17 @@ def constraint_attr(env, name: str, default=None):
             return getattr(layer, name)
         layer = getattr(layer, "env", None)
     return default
+
+
+def cost_limit_of(env, override: float | None = None) -> float:
+    """Return C_max for training on ``env``: ``override`` (a config's ``cost_limit``) if given,
+    else the env's own (:func:`constraint_attr`); a TypeError if neither has one."""
+    limit = constraint_attr(env, "cost_limit") if override is None else override
+    if limit is None:
+        raise TypeError(f"no cost limit: give the config a cost_limit or train on a "
+                        f"ConstrainedVectorEnv (pppo_lite.make_vec) with one, not a plain "
+                        f"{type(env).__name__}")
+    return _check_cost_limit(limit)
 
 
 def _check_cost_limit(cost_limit: float) -> float:

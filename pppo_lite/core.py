@@ -29,7 +29,7 @@ import os
 import tempfile
 import time
 import weakref
-from dataclasses import dataclass, field, fields, is_dataclass, asdict
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 

@@ -1059,11 +1059,8 @@ def train(cfg: CPOConfig, env=None, progress: bool = False) -> core.History:
     if getattr(env, "num_envs", None) != cfg.episodes_per_batch:
         raise ValueError(f"env has {getattr(env, 'num_envs', None)} sub-envs but "
                          f"cfg.episodes_per_batch is {cfg.episodes_per_batch}")
-    env_limit, gamma = cmdp.constraint_attr(env, "cost_limit"), cmdp.constraint_attr(env, "gamma")
-    if env_limit is None or gamma is None:
-        raise TypeError("env must be a ConstrainedVectorEnv (with cost_limit and gamma)")
-    cost_limit = float(env_limit if cfg.cost_limit is None else cfg.cost_limit)
-    gamma = float(gamma)
+    cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
 
     policy = core.make_policy(env.single_observation_space, env.single_action_space,
                               cfg.hidden_sizes, cfg.activation, cfg.init, gen)

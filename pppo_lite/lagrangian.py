@@ -157,11 +157,7 @@ def train(cfg: LagrangianConfig, env=None, progress: bool = False) -> core.Histo
     obs_space, act_space = check_vec_env(env)
     obs_dim = int(np.prod(obs_space.shape))
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
-    env_limit = cmdp.constraint_attr(env, "cost_limit")
-    if env_limit is None and cfg.cost_limit is None:
-        raise TypeError("no cost limit: give cfg.cost_limit or a ConstrainedVectorEnv "
-                        "(pppo_lite.make_vec) with a cost_limit")
-    cost_limit = float(env_limit if cfg.cost_limit is None else cfg.cost_limit)
+    cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
 
     # softmax for Discrete actions, diagonal Gaussian (log sigma_0 = -0.5) for a 1-d Box
     policy = core.make_policy(obs_space, act_space, cfg.hidden, cfg.activation, "lecun_normal",

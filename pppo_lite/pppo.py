@@ -808,10 +808,7 @@ def train(cfg: PPPOConfig, env=None, progress: bool = False, return_agent: bool 
         import pppo_lite
         env = pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
-    cost_limit = float(cfg.cost_limit if cfg.cost_limit is not None
-                       else cmdp.constraint_attr(env, "cost_limit", math.nan))
-    if not math.isfinite(cost_limit) or cost_limit < 0:
-        raise ValueError("no cost limit: give cfg.cost_limit or an env with a cost_limit")
+    cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
     agent = make_agent(env, cfg, gen)
     policy_opt, value_opt = _policy_optimizer(agent, cfg), _value_optimizer(agent, cfg)
     hist = core.History(meta={"algo": "pppo", "config": dataclasses.asdict(cfg),

@@ -105,11 +105,7 @@ def train(cfg: RandomConfig, env=None, progress: bool = False) -> core.History:
     if env is None:
         env = pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)
     _, space = check_vec_env(env)
-    env_limit = cmdp.constraint_attr(env, "cost_limit")
-    if env_limit is None and cfg.cost_limit is None:
-        raise TypeError("no cost limit: give cfg.cost_limit or a ConstrainedVectorEnv "
-                        "(pppo_lite.make_vec) with a cost_limit")
-    cost_limit = float(env_limit if cfg.cost_limit is None else cfg.cost_limit)
+    cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
     act_fn = uniform_act_fn(space, rng)
 
     hist = core.History(meta={"algo": "random", "config": dataclasses.asdict(cfg),

@@ -71,7 +71,7 @@ from torch import nn
 
 import pppo_lite
 from pppo_lite import cmdp, core
-from pppo_lite.dqn import (ReplayBuffer, check_discrete, linear_schedule, polyak_update,
+from pppo_lite.dqn import (ReplayBuffer, check_discrete, polyak_update,
                            q_network, td_loss, td_target)
 
 __all__ = ["SDQNConfig", "train", "train_agent", "solve_lp", "solve_lp_pulp", "lyapunov_eps",
@@ -667,10 +667,7 @@ def train_agent(cfg: SDQNConfig, env=None, progress: bool = False):
     obs_dim = int(np.prod(env.single_observation_space.shape))
     horizon = cfg.horizon or cmdp.spec_of(cfg.env_id).horizon
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
-    cost_limit = cmdp.constraint_attr(env, "cost_limit")
-    if cost_limit is None:
-        raise TypeError("sDQN needs a cost limit: give a ConstrainedVectorEnv (pppo_lite.make_vec)")
-    cost_limit = float(cost_limit)
+    cost_limit = cmdp.cost_limit_of(env)
     agent = SDQNAgent(obs_dim, n_act, cfg, horizon, cost_limit, gamma, gen)
     q_params = [p for n in (agent.q_r, agent.q_c, agent.q_t) for p in n.parameters()]
     q_opt = torch.optim.Adam(q_params, lr=cfg.lr, foreach=True)

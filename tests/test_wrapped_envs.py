@@ -5,8 +5,6 @@ returns the default: an agent would train with no C_max. ``cmdp.constraint_attr`
 the wrapper chain; here every agent trains on a wrapped env and must log exactly what it logs
 on the bare env (same seed), and record the env's C_max where its History records one.
 """
-import dataclasses
-import math
 
 import gymnasium
 import numpy as np
@@ -74,9 +72,22 @@ def test_agents_see_the_cost_limit_through_a_wrapper(module, cfg, n):
                                       err_msg=k)
 
 
-def test_lagrangian_and_random_without_any_cost_limit_say_so():
-    bare = gymnasium.make_vec("CartPole-v1", num_envs=5, vectorization_mode="vector_entry_point")
-    for module, cfg in ((lagrangian, lagrangian.LagrangianConfig(iterations=1)),
-                        (random_agent, random_agent.RandomConfig(iterations=1))):
-        with pytest.raises(TypeError, match="no cost limit"):
-            module.train(cfg, env=bare)
+@pytest.mark.parametrize("module,cfg,n", [
+    (lagrangian, lagrangian.LagrangianConfig(iterations=1), 5),
+    (random_agent, random_agent.RandomConfig(iterations=1), 5),
+    (cpo, cpo.CPOConfig(iterations=1), 5),
+    (pppo, pppo.PPPOConfig(n_iters=1), 5),
+    (sdqn, sdqn.SDQNConfig(total_steps=200), 4),
+], ids=["lagrangian", "random_agent", "cpo", "pppo", "sdqn"])
+def test_constrained_agents_without_any_cost_limit_say_so(module, cfg, n):
+    bare = gymnasium.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
+    with pytest.raises(TypeError, match="no cost limit"):
+        module.train(cfg, env=bare)
+
+
+def test_cost_limit_of_prefers_the_override_and_checks_it():
+    env = wrap(pppo_lite.make_vec(ENV, 2))
+    assert cmdp.cost_limit_of(env) == 100.0
+    assert cmdp.cost_limit_of(env, 7) == 7.0
+    with pytest.raises(ValueError, match="non-negative"):
+        cmdp.cost_limit_of(env, -1.0)
