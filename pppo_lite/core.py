@@ -42,6 +42,7 @@ from pppo_lite import cmdp
 
 __all__ = [
     "make_generators", "setup_torch", "mlp", "init_linear", "CategoricalPolicy", "numpy_forward",
+    "numpy_forward_cached", "numpy_backward", "numpy_backprop_supported",
     "Batch", "collect_episodes", "StepCollector",
     "discounted_cumsum", "reward_to_go", "gae",
     "History", "budget", "BUDGET_ENV", "FIGURES_ENV", "figures_dir", "repo_root",
@@ -215,12 +216,28 @@ class CategoricalPolicy(nn.Module):
         generator by inverse CDF, so it is seeded and cheap.
         """
         logits = numpy_forward(self.logits_net, obs).astype(np.float64)
+        if logits.ndim == 2 and logits.shape[1] == 2:
+            return _act_two(logits, rng)
         z = logits - logits.max(axis=-1, keepdims=True)
         cdf = np.cumsum(np.exp(z), axis=-1)          # unnormalised; cdf[:, -1] = sum exp(z)
         total = cdf[:, -1]
         u = rng.random(len(z)) * total
         act = np.minimum((cdf < u[:, None]).sum(-1), z.shape[1] - 1)
         return act, z[np.arange(len(act)), act] - np.log(total)
+
+
+def _act_two(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`CategoricalPolicy.act` for two actions, the same floating-point operations on
+    columns (so the same actions and log-probabilities bit for bit; ``tests/test_core.py``
+    checks it) in half the numpy calls: the step loop of every CartPole run goes through it."""
+    l0, l1 = logits[:, 0], logits[:, 1]
+    m = np.maximum(l0, l1)
+    z0, z1 = l0 - m, l1 - m
+    e0 = np.exp(z0)
+    total = e0 + np.exp(z1)                      # cdf[:, -1] of the general case
+    u = rng.random(len(total)) * total           # u < total: the last action is never passed
+    act = (e0 < u).astype(np.int64)
+    return act, np.where(act == 1, z1, z0) - np.log(total)
 
 
 _NUMPY_ACTIVATIONS = {nn.Sigmoid: _expit, nn.Tanh: np.tanh,
@@ -263,6 +280,19 @@ def _view(step: list, i: int) -> np.ndarray:
     return step[i + 2]
 
 
+def _cached_plan(net: nn.Module) -> tuple:
+    """Return (plan, whether :func:`numpy_backward` supports it) for ``net``, built once."""
+    entry = _PLANS.get(id(net))
+    if entry is None or entry[0]() is not net:
+        key = id(net)
+        plan = _numpy_plan(net)
+        ok = plan is not None and all((isinstance(step, list) and step[3] is not None)
+                                      or step in _NUMPY_ACTIVATION_GRADS for step in plan)
+        entry = (weakref.ref(net, lambda _, key=key: _PLANS.pop(key, None)), plan, ok)
+        _PLANS[key] = entry
+    return entry[1], entry[2]
+
+
 def numpy_forward(net: nn.Module, obs: np.ndarray) -> np.ndarray:
     """Return ``net(obs)`` as a float32 numpy array, computed in numpy when ``net`` is made of
     (nested) ``nn.Sequential``, ``nn.Linear`` and sigmoid/tanh/ReLU/identity layers, by torch
@@ -275,12 +305,7 @@ def numpy_forward(net: nn.Module, obs: np.ndarray) -> np.ndarray:
     parameter whose storage was replaced gets a fresh view. The two passes agree to float32
     rounding (``tests/test_core.py`` checks it).
     """
-    entry = _PLANS.get(id(net))
-    if entry is None or entry[0]() is not net:
-        key = id(net)
-        entry = (weakref.ref(net, lambda _, key=key: _PLANS.pop(key, None)), _numpy_plan(net))
-        _PLANS[key] = entry
-    plan = entry[1]
+    plan = _cached_plan(net)[0]
     x = np.asarray(obs, dtype=np.float32)
     if plan is None:
         with torch.no_grad():
@@ -293,6 +318,77 @@ def numpy_forward(net: nn.Module, obs: np.ndarray) -> np.ndarray:
         else:
             x = step(x)
     return x
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    """The logistic function as 0.5 tanh(x / 2) + 0.5: no overflow, and a few times faster than
+    scipy's expit on float32 arrays (the gradient passes only; acting keeps expit)."""
+    y = np.tanh(0.5 * x)
+    y *= 0.5
+    y += 0.5
+    return y
+
+
+# For the gradient passes: each activation's forward and its derivative from the *output* y.
+_NUMPY_ACTIVATION_GRADS = {_expit: (_sigmoid, lambda y: y * (1.0 - y)),
+                           np.tanh: (np.tanh, lambda y: 1.0 - y * y)}
+
+
+def numpy_backprop_supported(net: nn.Module) -> bool:
+    """Whether :func:`numpy_forward_cached` / :func:`numpy_backward` can evaluate ``net``: (nested)
+    ``nn.Sequential`` of ``nn.Linear`` layers with biases and sigmoid/tanh activations."""
+    return _cached_plan(net)[1]
+
+
+def numpy_forward_cached(net: nn.Module, obs: np.ndarray) -> tuple[np.ndarray, list]:
+    """Return (``net(obs)`` as float32 numpy, the cache :func:`numpy_backward` needs).
+
+    The same numpy pass over the live weights as :func:`numpy_forward`, keeping every layer's
+    input. Only for nets where :func:`numpy_backprop_supported` holds (else a TypeError). The
+    cache holds views of the live weights: run the backward pass before they change.
+    """
+    plan, ok = _cached_plan(net)
+    if not ok:
+        raise TypeError("numpy_forward_cached needs nn.Sequential of nn.Linear (with bias) and "
+                        "sigmoid/tanh layers")
+    x = np.asarray(obs, dtype=np.float32)
+    cache: list = []
+    for step in plan:
+        if isinstance(step, list):
+            w = _view(step, 0)
+            cache.append((w, x))
+            x = x @ w.T
+            x += _view(step, 3)
+        else:
+            forward, derivative = _NUMPY_ACTIVATION_GRADS[step]
+            x = forward(x)
+            cache.append((derivative, x))
+    return x, cache
+
+
+def numpy_backward(cache: list, grad_out: np.ndarray) -> list[np.ndarray]:
+    """Return d loss / d theta for the net of a :func:`numpy_forward_cached` pass, given
+    ``grad_out`` = d loss / d output (same shape as the output), as float32 arrays in
+    ``net.parameters()`` order (weight, bias of each Linear).
+
+    Reverse-mode differentiation written out (the chain rule layer by layer): for y = x W^T + b,
+    dW = g^T x, db = sum_rows g, dx = g W; for y = act(x), dx = g act'(x) with act' taken from y.
+    ``tests/test_core.py`` checks it against torch autograd and finite differences.
+    """
+    g = np.asarray(grad_out, dtype=np.float32)
+    ones = np.ones(len(g), dtype=np.float32)    # ones @ g: the column sums, faster than sum(0)
+    grads: list[np.ndarray] = []
+    for i in range(len(cache) - 1, -1, -1):
+        a, b = cache[i]
+        if isinstance(a, np.ndarray):            # Linear: (weight, its input)
+            grads.append(ones @ g)
+            grads.append(g.T @ b)
+            if i > 0:
+                g = g @ a
+        else:                                     # activation: (derivative fn, its output)
+            g = g * a(b)
+    grads.reverse()
+    return grads
 
 
 # --------------------------------------------------------------------------------------------

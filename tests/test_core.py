@@ -1,4 +1,5 @@
 """Tests of pppo_lite.core against explicit loops and direct computation."""
+import copy
 import json
 import math
 import os
@@ -284,6 +285,9 @@ def test_check_finite():
 
 
 # ----------------------------------------------------------------------- numpy acting
+_ACT = {"sigmoid": torch.nn.Sigmoid, "tanh": torch.nn.Tanh}
+
+
 @pytest.mark.parametrize("activation", ["sigmoid", "tanh", "relu", "identity"])
 def test_numpy_forward_matches_torch(activation):
     net = mlp([4, 16, 8, 3], activation, generator=make_generators(1)[1], output_gain=2.0)
@@ -319,6 +323,65 @@ def test_numpy_forward_nested_falls_back_and_follows_weight_updates():
             p.mul_(0.5)
     assert gap(twin) < 1e-6 and gap(nested) < 1e-5
     assert np.abs(core.numpy_forward(twin, obs) - core.numpy_forward(nested, obs)).max() > 1e-3
+
+
+@pytest.mark.parametrize("activation", ["sigmoid", "tanh"])
+def test_numpy_backward_matches_autograd_and_finite_differences(activation):
+    gen = make_generators(3)[1]
+    net = torch.nn.Sequential(torch.nn.Sequential(torch.nn.Linear(4, 6), _ACT[activation]()),
+                              mlp([6, 5, 3], activation, generator=gen, output_gain=2.0))
+    rng = np.random.default_rng(5)
+    obs = rng.normal(size=(9, 4)).astype(np.float32) * 2
+    w = rng.normal(size=(9, 3)).astype(np.float32)          # loss = sum(w * net(obs))
+    out, cache = core.numpy_forward_cached(net, obs)
+    grads = core.numpy_backward(cache, w)
+    loss = (torch.as_tensor(w) * net(torch.as_tensor(obs))).sum()
+    loss.backward()
+    params = list(net.parameters())
+    assert len(grads) == len(params)
+    np.testing.assert_allclose(out, net(torch.as_tensor(obs)).detach().numpy(), rtol=1e-5, atol=1e-6)
+    for g, p in zip(grads, params):
+        assert g.shape == tuple(p.shape) and g.dtype == np.float32
+        np.testing.assert_allclose(g, p.grad.numpy(), rtol=1e-4, atol=1e-5)
+    # central differences in float64 on a copy, for a few entries of every parameter
+    net64 = copy.deepcopy(net).double()
+    x64, w64 = torch.as_tensor(obs, dtype=torch.float64), torch.as_tensor(w, dtype=torch.float64)
+    for g, p in zip(grads, net64.parameters()):
+        flat = p.data.view(-1)
+        for j in rng.choice(flat.numel(), size=min(4, flat.numel()), replace=False):
+            old, h = flat[j].item(), 1e-6
+            with torch.no_grad():
+                flat[j] = old + h
+                up = (w64 * net64(x64)).sum().item()
+                flat[j] = old - h
+                down = (w64 * net64(x64)).sum().item()
+                flat[j] = old
+            assert g.reshape(-1)[j] == pytest.approx((up - down) / (2 * h), rel=1e-3, abs=1e-4)
+    # unsupported layers are refused, not silently mis-differentiated
+    relu = mlp([4, 5, 2], "relu", generator=gen)
+    assert core.numpy_backprop_supported(net) and not core.numpy_backprop_supported(relu)
+    with pytest.raises(TypeError, match="sigmoid/tanh"):
+        core.numpy_forward_cached(relu, obs)
+
+
+def test_two_action_sampling_is_the_general_rule_bit_for_bit():
+    # the inverse-CDF rule written for any number of actions, as act() does for three or more
+    def general(logits, rng):
+        z = logits - logits.max(axis=-1, keepdims=True)
+        cdf = np.cumsum(np.exp(z), axis=-1)
+        u = rng.random(len(z)) * cdf[:, -1]
+        act = np.minimum((cdf < u[:, None]).sum(-1), z.shape[1] - 1)
+        return act, z[np.arange(len(act)), act] - np.log(cdf[:, -1])
+
+    rng = np.random.default_rng(0)
+    for scale in (0.01, 1.0, 30.0):
+        logits = rng.normal(size=(20000, 2)) * scale
+        logits[:5] = [[0.0, 0.0], [3.0, 3.0], [-800.0, 0.0], [0.0, -800.0], [1e-300, 0.0]]
+        a, lp = core._act_two(logits, np.random.default_rng(1))
+        ref_a, ref_lp = general(logits, np.random.default_rng(1))
+        assert a.dtype == ref_a.dtype and np.array_equal(a, ref_a)
+        assert np.array_equal(lp, ref_lp)
+    assert 0.3 < a.mean() < 0.7
 
 
 def test_categorical_act_log_probs_match_torch_for_a_nested_net():
