@@ -68,7 +68,7 @@ from torch import nn
 from pppo_lite import cmdp, core
 from pppo_lite.cpo import (conjugate_gradient, fisher_vector_product, flat_grad, flat_params,
                            set_flat_params)
-from pppo_lite.ppo import clip_surrogate
+from pppo_lite.ppo import clip_surrogate, clip_surrogate_grad
 
 __all__ = ["PPPOConfig", "REPORT_PRESET", "TUNED_PRESET", "CIRCLE_PRESET", "PPPOAgent", "project_half_space",
            "project_half_space_metric", "predicted_cost", "cost_surrogate", "BatchTensors",
@@ -174,6 +174,13 @@ class PPPOConfig:
     """Conjugate-gradient iterations for H^{-1} g_C in the KL projection."""
     cost_limit: float | None = None
     """C_max; None takes the environment's (100 on CartPoleLeft-v0)."""
+    autograd: bool = False
+    """Compute the gradients of the PPO-clip steps and of the value fit with torch autograd.
+    False (the default) uses the hand-written numpy backward pass of the report's network
+    (:func:`pppo_lite.core.numpy_backward`, :func:`pppo_lite.ppo.clip_surrogate_grad`) where it
+    applies (finite actions, no entropy bonus): the same gradients to float32 rounding
+    (``tests/test_pppo.py``), about 2-4 times faster on this tiny network, where torch's per-call
+    overhead dominates. The optimizers (Adam, SGD) are torch's either way."""
 
     def __post_init__(self):
         if not isinstance(self.env_id, str) or not self.env_id:
@@ -653,13 +660,20 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
     ``theta_new``, ``cost_grad`` (tensors) and the scalars logged in History.
     """
     theta_k = flat_params(agent.policy)
-    # One forward pass at theta_k serves g_C, pi_k (for the KL and the entropy) and the first
-    # PPO step (at theta_k the PPO objective's graph is the same).
-    logp_k, dist_graph = agent.log_prob_and_dist(data.obs, data.act)
-    dist_k = (tuple(d.detach() for d in dist_graph) if isinstance(dist_graph, tuple)
-              else dist_graph.detach())
     safe = data.cost_return <= cost_limit
-    cost_grad = estimate_cost_grad(agent, data, logp=logp_k, retain_graph=safe)  # Eq. (P4)
+    fast = _numpy_path(agent, cfg)
+    if fast:             # the same quantities by the numpy forward and backward passes
+        arrays = _numpy_policy_batch(data)
+        pass_k = _numpy_log_probs(agent, arrays)
+        dist_k = torch.from_numpy(pass_k[2])
+        cost_grad = _numpy_cost_grad(agent, data, arrays, pass_k)                  # Eq. (P4)
+    else:
+        # One forward pass at theta_k serves g_C, pi_k (for the KL and the entropy) and the
+        # first PPO step (at theta_k the PPO objective's graph is the same).
+        logp_k, dist_graph = agent.log_prob_and_dist(data.obs, data.act)
+        dist_k = (tuple(d.detach() for d in dist_graph) if isinstance(dist_graph, tuple)
+                  else dist_graph.detach())
+        cost_grad = estimate_cost_grad(agent, data, logp=logp_k, retain_graph=safe)  # Eq. (P4)
     core.check_finite("cost gradient", cost_grad, iteration)
     J_c = data.cost_return
     se = data.cost_return_se if cost_se is None else float(cost_se)
@@ -675,9 +689,10 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
         if cfg.projection == "kl":
             direction = kl_direction(agent, data.obs, cost_grad, cfg.kl_damping, cfg.cg_iters,
                                      dist_k=dist_k)
-        logp, dist = logp_k, dist_graph
-        for step in range(cfg.policy_iters):                        # PPO-clip with Adam
-            if step > 0:
+        for step in range(cfg.policy_iters if not fast else 0):    # PPO-clip with Adam
+            if step == 0:
+                logp, dist = logp_k, dist_graph
+            else:
                 if cfg.entropy_coef > 0:
                     logp, dist = agent.log_prob_and_dist(data.obs, data.act)
                 else:
@@ -690,8 +705,12 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
             policy_opt.zero_grad(set_to_none=True)
             loss.backward()
             policy_opt.step()
+        if fast:                         # the same steps, gradients by the numpy backward pass
+            for step in range(cfg.policy_iters):
+                obj, clip_info = _numpy_ppo_step(agent, policy_opt, arrays, cfg.clip_eps,
+                                                 iteration, pass_k if step == 0 else None)
         info.update(clip_frac=clip_info["clip_frac"], approx_kl=clip_info["approx_kl"],
-                    surrogate=float(obj.detach()))
+                    surrogate=float(obj.detach() if isinstance(obj, torch.Tensor) else obj))
         theta_ppo = flat_params(agent.policy)
         theta_new = theta_ppo
         if cfg.projection != "none":                                # Eq. (P2), anchored at theta_k
@@ -715,7 +734,9 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
             capped = 1.0
     core.check_finite("policy parameters", theta_new, iteration)
     set_flat_params(agent.policy, theta_new)
-    step_kl = _step_kl(agent, data.obs, dist_k)
+    kl_of = (lambda: _numpy_step_kl(agent, arrays[0], pass_k[2])) if fast else (  # noqa: E731
+        lambda: _step_kl(agent, data.obs, dist_k))
+    step_kl = kl_of()
     backtracks = 0
     if cfg.max_kl is not None and step_kl > cfg.max_kl:             # trust region: backtrack
         step = theta_new - theta_k
@@ -723,12 +744,14 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
             backtracks += 1
             theta_new = theta_k + 0.5 ** backtracks * step
             set_flat_params(agent.policy, theta_new)
-            step_kl = _step_kl(agent, data.obs, dist_k)
+            step_kl = kl_of()
         capped = 1.0
     info.update(capped=capped, step_kl=step_kl, backtracks=float(backtracks))
 
     value_loss = math.nan
-    if value_opt is not None:                                       # fit V and V_C
+    if value_opt is not None and fast:
+        value_loss = _numpy_value_fit(agent, value_opt, data, cfg, iteration)
+    elif value_opt is not None:                                     # fit V and V_C
         feat = agent.features(data.obs)       # the value fit does not move the shared layer
         for _ in range(cfg.value_iters):
             v, vc = agent.values(feat=feat)
@@ -750,6 +773,109 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
 
 
 _MAX_BACKTRACKS = 12
+
+
+# --------------------------------------------------------------------------------------------
+# The numpy backward pass of the report's network (cfg.autograd False)
+# --------------------------------------------------------------------------------------------
+def _numpy_path(agent: PPPOAgent, cfg: PPPOConfig) -> bool:
+    """Whether the PPO-clip steps and the value fit take the hand-written numpy gradients."""
+    return (not cfg.autograd and not agent.continuous and cfg.entropy_coef == 0
+            and all(core.numpy_backprop_supported(m) for m in
+                    (agent.policy.logits_net, agent.v_head, agent.vc_head)))
+
+
+def _numpy_policy_batch(data: BatchTensors) -> tuple:
+    obs = data.obs.numpy()
+    act = data.act.numpy().astype(np.int64)
+    return obs, np.arange(len(act)), act, data.logp_old.numpy(), data.adv.numpy()
+
+
+def _numpy_log_probs(agent: PPPOAgent, arrays: tuple) -> tuple:
+    """Return (log pi(a|s), pi(.|s), log pi(.|s), the backward cache) at the current theta."""
+    obs, rows, act = arrays[:3]
+    logits, cache = core.numpy_forward_cached(agent.policy.logits_net, obs)
+    z = logits - logits.max(axis=1, keepdims=True)
+    ez = np.exp(z)
+    total = ez.sum(axis=1, keepdims=True)
+    logp_all = z - np.log(total)
+    return logp_all[rows, act], ez / total, logp_all, cache
+
+
+def _logp_backward(arrays: tuple, fwd: tuple, g_logp: np.ndarray) -> list[np.ndarray]:
+    """Backpropagate d loss / d log pi(a|s) = ``g_logp`` to theta: log pi(a|s) = z_a - log
+    sum_b exp z_b, so d loss / dz = g_logp (onehot(a) - pi(.|s))."""
+    rows, act = arrays[1], arrays[2]
+    g_logits = -fwd[1] * g_logp[:, None]
+    g_logits[rows, act] += g_logp
+    return core.numpy_backward(fwd[3], g_logits)
+
+
+def _numpy_cost_grad(agent: PPPOAgent, data: BatchTensors, arrays: tuple, fwd: tuple
+                     ) -> torch.Tensor:
+    """g_C of Eq. (P4), flat: the gradient of :func:`cost_surrogate` through the numpy pass,
+    dL_C/d log pi_t = gamma^t r_t A^C_t / N."""
+    ratio = np.exp(fwd[0] - arrays[3])
+    g_logp = data.discount.numpy() * ratio * data.cost_adv.numpy() / data.n_episodes
+    grads = _logp_backward(arrays, fwd, g_logp.astype(np.float32))
+    return torch.from_numpy(np.concatenate([g.ravel() for g in grads]))
+
+
+def _numpy_step_kl(agent: PPPOAgent, obs: np.ndarray, logp_all_k: np.ndarray) -> float:
+    """mean_s KL(pi_k(.|s) || pi_theta(.|s)) as :func:`_step_kl`, by the numpy forward pass."""
+    logits = core.numpy_forward(agent.policy.logits_net, obs)
+    z = logits - logits.max(axis=1, keepdims=True)
+    logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+    return float((np.exp(logp_all_k) * (logp_all_k - logp_all)).sum(1).mean())
+
+
+def _numpy_ppo_step(agent: PPPOAgent, policy_opt: torch.optim.Optimizer, arrays: tuple,
+                    clip_eps: float, iteration: int, fwd: tuple | None = None
+                    ) -> tuple[float, dict]:
+    """One Adam step on -L^CLIP with the gradient from the numpy backward pass; returns
+    (L^CLIP before the step, its diagnostics), as the autograd loop reports them. ``fwd``: the
+    :func:`_numpy_log_probs` pass at the current theta, if the caller has it.
+
+    g = dL/d log pi(a|s) comes from :func:`pppo_lite.ppo.clip_surrogate_grad`.
+    """
+    if fwd is None:
+        fwd = _numpy_log_probs(agent, arrays)
+    obj, g_logp, clip_info = clip_surrogate_grad(fwd[0], arrays[3], arrays[4], clip_eps)
+    core.check_finite("PPO-clip loss", -obj, iteration)
+    grads = _logp_backward(arrays, fwd, -g_logp)
+    policy_opt.zero_grad(set_to_none=True)
+    for p, g in zip(agent.policy_parameters(), grads):
+        p.grad = torch.from_numpy(g)
+    policy_opt.step()
+    return obj, clip_info
+
+
+def _numpy_value_fit(agent: PPPOAgent, value_opt: torch.optim.Optimizer, data: BatchTensors,
+                     cfg: PPPOConfig, iteration: int) -> float:
+    """``cfg.value_iters`` steps of the value fit with numpy gradients (the same loss, on the
+    shared features at the new theta, as the autograd loop); returns the last loss."""
+    feat = core.numpy_forward(agent.shared, data.obs.numpy())
+    heads = [(agent.v_head, data.ret.numpy())]
+    if cfg.cost_adv == "gae":
+        heads.append((agent.vc_head, data.cost_ret.numpy()))
+    n = max(len(feat), 1)
+    loss = math.nan
+    for _ in range(cfg.value_iters):
+        loss = 0.0
+        grads: dict[int, np.ndarray] = {}
+        for head, target in heads:
+            out, cache = core.numpy_forward_cached(head, feat)
+            err = out[:, 0] - target
+            loss += float(err @ err) / n
+            for p, g in zip(head.parameters(), core.numpy_backward(cache, (2.0 / n) * err[:, None])):
+                grads[id(p)] = g
+        core.check_finite("value loss", loss, iteration)
+        value_opt.zero_grad(set_to_none=True)
+        for p in agent.value_parameters():
+            if id(p) in grads:
+                p.grad = torch.from_numpy(grads[id(p)])
+        value_opt.step()
+    return loss
 
 
 def _step_kl(agent: PPPOAgent, obs: torch.Tensor, dist_k) -> float:

@@ -272,6 +272,44 @@ def test_entropy_bonus_adds_its_gradient_to_the_ppo_step():
     assert float(torch.linalg.vector_norm(steps[0.5] - steps[0.0])) > 1e-3
 
 
+@pytest.mark.parametrize("cost_adv,projection,max_kl", [("gae", "l2", None),
+                                                        ("rtg", "kl", 1e-3)])
+def test_numpy_gradients_give_the_autograd_iteration(cost_adv, projection, max_kl):
+    # one iteration of Algorithm 1 on a CartPoleLeft batch from the same agent twice: with
+    # torch autograd (the reference) and with the hand-written numpy backward pass; 10 Adam
+    # steps, a binding projection and 10 value steps must end at the same parameters
+    import copy
+    env = pppo_lite.make_vec("CartPoleLeft-v0", 5)
+    rng, gen = core.make_generators(3)
+    base = pppo.make_agent(env, PPPOConfig(), gen)
+    batch = core.collect_episodes(env, lambda o: base.policy.act(o, rng), rng)
+    out = {}
+    for autograd in (True, False):
+        cfg = PPPOConfig(policy_iters=10, value_iters=10, policy_lr=0.02, cost_adv=cost_adv,
+                         cost_margin=5.0, projection=projection, max_kl=max_kl,
+                         autograd=autograd)          # safe, and projected to J - 4.5
+        agent = copy.deepcopy(base)
+        data = prepare_batch(agent, batch, 1.0, cfg)
+        assert pppo._numpy_path(agent, cfg) is not autograd
+        opt, vopt = pppo._policy_optimizer(agent, cfg), pppo._value_optimizer(agent, cfg)
+        info = pppo.pppo_iteration(agent, opt, vopt, data, data.cost_return + 0.5, cfg)
+        out[autograd] = info, [p.detach().clone() for p in agent.parameters()]
+    (ref, ref_params), (fast, fast_params) = out[True], out[False]
+    assert ref["projected"] == fast["projected"] == 1.0
+    for p, q in zip(ref_params, fast_params):
+        torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5)
+    assert float(torch.linalg.vector_norm(ref["theta_ppo"] - ref["theta_k"])) > 0.05
+    torch.testing.assert_close(fast["cost_grad"], ref["cost_grad"], rtol=1e-4, atol=1e-5)
+    for key in ("surrogate", "clip_frac", "approx_kl", "value_loss", "proj_length", "entropy",
+                "step_kl", "backtracks"):
+        assert fast[key] == pytest.approx(ref[key], rel=1e-4, abs=1e-6), key
+    assert (ref["backtracks"] > 0) == (max_kl is not None)
+    # the numpy path is only taken where it applies
+    agent = copy.deepcopy(base)
+    assert not pppo._numpy_path(agent, PPPOConfig(entropy_coef=0.01))
+    assert not pppo._numpy_path(_box_agent()[1], PPPOConfig())
+
+
 def test_reanchoring_at_each_iterate_would_break_the_constraint():
     """The report's bug, for contrast: projecting each inner step onto the half-space anchored at
     the previous iterate lets the total step exceed the budget measured from theta_k."""
