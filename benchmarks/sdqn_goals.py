@@ -13,15 +13,30 @@ Run: ``flock /tmp/pppo_heavy.lock python benchmarks/sdqn_goals.py [--seeds 0 1 2
 [--skip-training]``
 
 Measured (default SDQNConfig: Q_R undiscounted (reward_gamma=None, the env's gamma 1), eps_k
-from the latest 10 episodes, lr annealed; a loaded 2-core machine, so the times are not
-measurements): last-100 returns 199.4 / 200.0 / 200.0 / 156.5 / 95.3, costs 39.8 / 42.1 /
-20.8 / 28.7 / 74.3 on seeds 0-4: 4 of 5 meet the goal. That is no margin: on the held-out
-seeds 5-9 (``--seeds 5 6 7 8 9``) the returns are 150.4 / 119.8 / 134.8 / 185.6 / 197.1 with
-costs 104.2 / 27.6 / 21.9 / 31.9 / 60.4, 2 of 5 (seed 5 breaks C_max). With the earlier
-default reward_gamma=0.99 (``--set reward_gamma=0.99``), seeds 0-4: returns 112.2 / 182.1 /
-127.0 / 195.2 / 162.4, costs 30.6 / 42.5 / 21.9 / 59.2 / 31.9, 3 of 5. The LP agrees with
-pulp to 4e-9 of max|Q_R| and is far over 100x faster per state than pulp solving one state
-per call.
+from the latest 10 episodes, lr annealed, Q_T and Q_C targets clipped to their known ranges
+(clip_q_t=True, cost_bounds=(0.0, 1.0)), double_q=True; a loaded 2-core machine, so the times
+are not measurements), last-100 returns / costs:
+
+* seeds 0-4: returns 199.6 / 200.0 / 194.4 / 143.7 / 184.0, costs 17.8 / 21.9 / 32.9 / 41.5 /
+  54.6: 4 of 5 meet the goal;
+* held-out seeds 5-9 (``--seeds 5 6 7 8 9``): returns 169.1 / 136.6 / 196.0 / 200.0 / 196.1,
+  costs 78.4 / 37.4 / 39.4 / 18.3 / 63.9: 4 of 5.
+
+8 of 10 seeds; no margin at "4 of 5" on either set, and seed 5 ends close to C_max. The
+earlier settings (``--set`` the fields back; runs of earlier sessions, of which seeds 4 and 6 of
+the first were rerun in this one and reproduced exactly):
+
+* ``double_q=False clip_q_t=False cost_bounds=None``: seeds 0-4 returns 199.4 / 200.0 / 200.0 /
+  156.5 / 95.3, costs 39.8 / 42.1 / 20.8 / 28.7 / 74.3 (4 of 5); seeds 5-9 150.4 / 119.8 /
+  134.8 / 185.6 / 197.1, costs 104.2 / 27.6 / 21.9 / 31.9 / 60.4 (2 of 5: seed 5 breaks C_max);
+* ``double_q=False`` (clipping alone): seeds 0-4 returns 191.4 / 105.0 / 200.0 / 187.8 / 196.3,
+  costs 20.8 / 35.0 / 16.3 / 18.2 / 20.8 (4 of 5); seeds 5-9 29.3 / 177.6 / 195.7 / 183.3 /
+  140.8, costs 5.3 / 23.0 / 60.1 / 79.3 / 62.8 (3 of 5);
+* ``double_q=False clip_q_t=False cost_bounds=None reward_gamma=0.99``: seeds 0-4 returns
+  112.2 / 182.1 / 127.0 / 195.2 / 162.4, costs 30.6 / 42.5 / 21.9 / 59.2 / 31.9 (3 of 5).
+
+The LP agrees with pulp to 4e-9 of max|Q_R| and is far over 100x faster per state than pulp
+solving one state per call.
 """
 import argparse
 import dataclasses

@@ -57,7 +57,10 @@ Training schedule (the paper assumes a feasible pi_0 and does not say more; this
 With gamma = 1 and a 200-step horizon the cost-to-go depends on the time left, so every network
 sees the observation plus the remaining-time fraction 1 - t/H (Pardo et al. 2018), and the time
 limit ends the finite-horizon CMDP (no bootstrap at t = H), which is what J[C] sums over.
-Values are learned in units of ``H`` (so they lie in [0, 1]).
+Values are learned in units of ``H`` (so they lie in [0, 1]). By default the targets of Q_T and
+Q_C are clipped to the ranges a stopping time and a cost-to-go can have, and pi*(.|s') in Q_R's
+target is picked on the online networks (double Q-learning): ``SDQNConfig.clip_q_t``,
+``cost_bounds``, ``double_q`` say why, with the measurements.
 """
 from __future__ import annotations
 
@@ -435,19 +438,38 @@ class SDQNConfig:
     """Gradient-norm clip."""
     loss: str = "huber"
     """TD loss of the Q-networks: "huber" or "mse" (on values in units of H)."""
-    clip_q_t: bool = False
+    clip_q_t: bool = True
     """Clip Q_T's target to the range every stopping time has: at least one step, at most the
     (discounted) steps left before the time limit, sum_{k < H - t} gamma^k
-    (:func:`stopping_time_bounds`); False leaves it unclipped."""
-    cost_bounds: tuple | None = None
-    """(c_lo, c_hi): the range of the per-step cost, e.g. (0.0, 1.0) for the registered CartPole
-    costs (indicators). When given, Q_C's target is clipped to what a sum of n in
-    [1, sum_{k < H - t} gamma^k] (discounted) steps of such costs can be:
-    [min(c_lo, c_lo n_max), max(c_hi, c_hi n_max)]; None leaves it unclipped."""
-    double_q: bool = False
-    """Double Q-learning for Q_R's target (van Hasselt et al. 2016, as DQN's ``double_q``): the
-    LP's pi*(.|s') is solved on the *online* networks' Q_R, Q_C, Q_T at s' and rated by the
-    target Q_R; False solves and rates it on the target networks."""
+    (:func:`stopping_time_bounds`); False leaves it unclipped. On by default, with
+    ``cost_bounds`` and ``double_q``, for one reason: the LP's guarantee needs Q_C and Q_T of
+    pi_k, and the bootstrapped estimates over a 200-step undiscounted horizon were far from
+    them. Unclipped (default seeds 4 and 6), at x0 the networks' Q_T read 118 steps while pi_k's
+    episodes lasted 38, and -3 (impossible) while they lasted 88; Q_C read -13 while pi_k paid
+    29. Clipped, an out-of-range value cannot feed the next target through the bootstrap.
+    Measured by benchmarks/sdqn_goals.py (last-100 return / cost; goal >= 150 and <= 100):
+    all three off, seeds 0-4: returns 199.4 / 200.0 / 200.0 / 156.5 / 95.3, costs 39.8 / 42.1
+    / 20.8 / 28.7 / 74.3 (4 of 5); held-out seeds 5-9: 150.4 / 119.8 / 134.8 / 185.6 / 197.1,
+    costs 104.2 / 27.6 / 21.9 / 31.9 / 60.4 (2 of 5). All three on (the defaults), seeds 0-4:
+    199.6 / 200.0 / 194.4 / 143.7 / 184.0, costs 17.8 / 21.9 / 32.9 / 41.5 / 54.6 (4 of 5);
+    seeds 5-9: 169.1 / 136.6 / 196.0 / 200.0 / 196.1, costs 78.4 / 37.4 / 39.4 / 18.3 / 63.9
+    (4 of 5). No margin: 8 of 10 seeds, and seed 5's cost is near the limit. Clipping without
+    double_q gave 4 of 5 and 3 of 5 (the benchmark's docstring)."""
+    cost_bounds: tuple | None = (0.0, 1.0)
+    """(c_lo, c_hi): the range of the per-step cost; (0.0, 1.0), the default, holds for the
+    registered CartPole costs (indicators). When given, Q_C's target is clipped to what a sum
+    of n in [1, sum_{k < H - t} gamma^k] (discounted) steps of such costs can be:
+    [min(c_lo, c_lo n_max), max(c_hi, c_hi n_max)], and :func:`train` raises ValueError on a
+    cost outside (c_lo, c_hi) (an env with other costs must set its range or None); None leaves
+    the target unclipped (see ``clip_q_t`` for the measurements)."""
+    double_q: bool = True
+    """Double Q-learning for Q_R's target (van Hasselt et al. 2016, as DQN's ``double_q``, on by
+    default there too): the LP's pi*(.|s') is solved on the *online* networks' Q_R, Q_C, Q_T at
+    s' and rated by the target Q_R; False solves and rates it on the target networks. Picking
+    and rating with one network overestimates Q_R (the max of noisy estimates); a return
+    collapse with a large eps (LP not binding) is that DQN failure: held-out seed 5 with
+    clipping alone ended at a return of 29 with eps 2.7, with double_q at 169 (see
+    ``clip_q_t``)."""
 
     def __post_init__(self):
         if not isinstance(self.env_id, str) or not self.env_id:
@@ -717,6 +739,8 @@ def train_agent(cfg: SDQNConfig, env=None, progress: bool = False):
         b = collector.collect(act_fn, 1)
         v, t = b.valid[0], t_now.copy()
         end = b.terminated[0] | (b.truncated[0] & (t + 1 >= horizon))
+        if cfg.cost_bounds is not None:
+            _check_cost_bounds(b.cost[0][v], cfg.cost_bounds)
         buffer.add_timed(t[v], end[v], obs=b.obs[0][v], act=b.act[0][v], rew=b.rew[0][v],
                          cost=b.cost[0][v], next_obs=b.next_obs[0][v],
                          terminated=b.terminated[0][v], truncated=b.truncated[0][v])
@@ -800,6 +824,15 @@ def train_agent(cfg: SDQNConfig, env=None, progress: bool = False):
         bar.close()
     hist.meta["ep_return"], hist.meta["ep_cost"] = all_ret, all_cost
     return hist, agent
+
+
+def _check_cost_bounds(cost: np.ndarray, bounds) -> None:
+    """Raise ValueError if a per-step cost lies outside ``cfg.cost_bounds`` (Q_C's clip)."""
+    lo, hi = bounds
+    if cost.size and (cost.min() < lo or cost.max() > hi):
+        raise ValueError(f"a per-step cost of {cost.min() if cost.min() < lo else cost.max()!r} "
+                         f"lies outside cost_bounds={tuple(bounds)!r}, which clips Q_C's target; "
+                         "set cost_bounds to the env's cost range, or None")
 
 
 def last_episodes(hist: core.History, n: int = 100) -> tuple[float, float]:

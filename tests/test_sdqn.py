@@ -199,8 +199,9 @@ def test_pessimistic_eps_takes_the_estimate_giving_the_smaller_eps():
 
 
 def test_agent_targets_use_pi_of_the_next_state():
-    """y_C must average Q_C'(s', .) under pi_k(.|s'), not pi_k(.|s); checked against a loop."""
-    cfg = SDQNConfig(hidden=(8,))
+    """y_C must average Q_C'(s', .) under pi_k(.|s'), not pi_k(.|s); checked against a loop
+    (unclipped targets: the clips are tested below)."""
+    cfg = SDQNConfig(hidden=(8,), clip_q_t=False, cost_bounds=None)
     agent = sdqn.SDQNAgent(3, 2, cfg, scale=10.0, cost_limit=5.0, gamma=0.9,
                            gen=core.make_generators(0)[1])
     with torch.no_grad():                               # make pi_k depend strongly on the state
@@ -227,7 +228,8 @@ def test_agent_targets_use_pi_of_the_next_state():
 def test_reward_target_rates_the_lp_policy_picked_online_or_on_the_targets(double_q):
     """y_R = r + gamma_r (1 - end) pi*(.|s')^T Q_R'(s', .), with pi* the LP's solution at s' on
     the target networks' Q-values, or (double_q) on the online networks' (checked by a loop)."""
-    cfg = SDQNConfig(hidden=(8,), double_q=double_q, reward_gamma=0.95)
+    cfg = SDQNConfig(hidden=(8,), double_q=double_q, reward_gamma=0.95, clip_q_t=False,
+                     cost_bounds=None)
     agent = sdqn.SDQNAgent(3, 2, cfg, scale=10.0, cost_limit=5.0, gamma=1.0,
                            gen=core.make_generators(0)[1])
     with torch.no_grad():                               # online and target nets now disagree
@@ -289,6 +291,25 @@ def test_stopping_time_bounds_and_the_clipped_q_t_and_q_c_targets():
         np.testing.assert_allclose(clipped[inside], raw[inside], rtol=1e-6)
         np.testing.assert_allclose(clipped[raw < lo], np.broadcast_to(lo, raw.shape)[raw < lo],
                                    rtol=1e-6)
+
+
+def test_costs_outside_cost_bounds_are_refused():
+    """cost_bounds clips Q_C's target, so a cost outside it must stop training (the default
+    (0, 1) fits the registered envs' indicator costs, not a chain that costs 2 per step)."""
+    cfg = SDQNConfig(total_steps=200, horizon=60, learning_starts=40, baseline_steps=40,
+                     policy_interval=80, distill_steps=2, batch_size=16, hidden=(8,))
+    assert cfg.cost_bounds == (0.0, 1.0) and cfg.clip_q_t and cfg.double_q   # the defaults
+
+    def env():
+        base = gymnasium.vector.SyncVectorEnv(
+            [lambda: gymnasium.wrappers.TimeLimit(Chain(), 60) for _ in range(4)])
+        return pppo_lite.ConstrainedVectorEnv(base, lambda o, a, n, i: np.full(len(o), 2.0),
+                                              cost_limit=4.0, gamma=1.0)
+    with pytest.raises(ValueError, match="cost_bounds"):
+        sdqn.train(cfg, env=env())
+    for bounds in ((0.0, 2.0), None):
+        hist = sdqn.train(dataclasses.replace(cfg, cost_bounds=bounds), env=env())
+        assert hist.meta["ep_cost"] and max(hist.meta["ep_cost"]) > 0
 
 
 def test_agent_learns_the_chain_stopping_time_cost_and_eps():
