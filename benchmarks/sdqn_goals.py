@@ -20,9 +20,11 @@ are not measurements), last-100 returns / costs:
 * seeds 0-4: returns 199.6 / 200.0 / 194.4 / 143.7 / 184.0, costs 17.8 / 21.9 / 32.9 / 41.5 /
   54.6: 4 of 5 meet the goal;
 * held-out seeds 5-9 (``--seeds 5 6 7 8 9``): returns 169.1 / 136.6 / 196.0 / 200.0 / 196.1,
-  costs 78.4 / 37.4 / 39.4 / 18.3 / 63.9: 4 of 5.
+  costs 78.4 / 37.4 / 39.4 / 18.3 / 63.9: 4 of 5;
+* a second held-out set, seeds 10-14 (run after the default was set): returns 129.6 / 186.8 /
+  179.0 / 187.2 / 187.5, costs 53.5 / 35.5 / 19.2 / 21.3 / 19.7: 4 of 5.
 
-8 of 10 seeds; no margin at "4 of 5" on either set, and seed 5 ends close to C_max. The
+12 of 15 seeds; no margin at "4 of 5" on any set, and seed 5 ends close to C_max. The
 earlier settings (``--set`` the fields back; runs of earlier sessions, of which seeds 4 and 6 of
 the first were rerun in this one and reproduced exactly):
 

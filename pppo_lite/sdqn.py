@@ -453,8 +453,9 @@ class SDQNConfig:
     costs 104.2 / 27.6 / 21.9 / 31.9 / 60.4 (2 of 5). All three on (the defaults), seeds 0-4:
     199.6 / 200.0 / 194.4 / 143.7 / 184.0, costs 17.8 / 21.9 / 32.9 / 41.5 / 54.6 (4 of 5);
     seeds 5-9: 169.1 / 136.6 / 196.0 / 200.0 / 196.1, costs 78.4 / 37.4 / 39.4 / 18.3 / 63.9
-    (4 of 5). No margin: 8 of 10 seeds, and seed 5's cost is near the limit. Clipping without
-    double_q gave 4 of 5 and 3 of 5 (the benchmark's docstring)."""
+    (4 of 5); seeds 10-14, run afterwards: 129.6 / 186.8 / 179.0 / 187.2 / 187.5, costs 53.5 /
+    35.5 / 19.2 / 21.3 / 19.7 (4 of 5). No margin: 12 of 15 seeds, and seed 5's cost is near
+    the limit. Clipping without double_q gave 4 of 5 and 3 of 5 (the benchmark's docstring)."""
     cost_bounds: tuple | None = (0.0, 1.0)
     """(c_lo, c_hi): the range of the per-step cost; (0.0, 1.0), the default, holds for the
     registered CartPole costs (indicators). When given, Q_C's target is clipped to what a sum
