@@ -18,6 +18,11 @@ Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned
 ``--preset report`` runs the report's hyperparameters; several ``--iters`` check that the goal
 holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig fields of the
 preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
+
+Measured (tuned preset, 400 iterations; solved and kept): 3 of seeds 0-9 (0, 5, 7) and 3 of
+seeds 10-19; with ``--set autograd=True`` 8 of seeds 0-9 (the seeds the preset was tuned on) and
+2 of 10-19. Median time to first solve 1.3-2.4 s. Violations, not time, decide: a failing seed
+has 1-8% of its iterations over C_max, or its return decays under 175 late in training.
 """
 import argparse
 import ast

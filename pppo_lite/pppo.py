@@ -257,7 +257,11 @@ REPORT_PRESET = PPPOConfig()
 #: preset: 4/5, 1/5, 4/5, 2/5); ``cost_recovery`` 0 (no cut asked at all) kept the return of all four
 #: seeds tried but violated in 3-6 of 400 iterations; on seeds 2 and 8, ``entropy_coef`` 0.01
 #: fixed 8 but not 2, and 10 episodes per batch, ``cost_adv="rtg"`` or ``max_kl`` 0.01 neither;
-#: without ``anneal_lr`` 2/5 of seeds 0-4 at 400.
+#: without ``anneal_lr`` 2/5 of seeds 0-4 at 400. All of the above was measured with torch autograd
+#: gradients (``autograd=True``), and it is what tuning on seeds 0-9 selected: on fresh seeds 10-19
+#: that run meets the goal on 2 of 10. With the numpy backward pass (the default since; the same
+#: gradients to float32 rounding, so a run agrees with autograd for about 60 iterations, then parts)
+#: the preset meets it on 3 of seeds 0-9 and 3 of seeds 10-19 (``benchmarks/pppo_goal.py --seeds``).
 TUNED_PRESET = PPPOConfig(n_iters=400, policy_lr=0.01, cost_margin=30.0, cost_margin_se=2.33,
                           cost_se_window=5, max_kl=0.02, max_step=0.5, anneal_lr=True)
 #: PPPO on continuous actions, for ``benchmarks/pppo_circle.py``: the CPO paper's Circle task on
