@@ -93,6 +93,10 @@ def main(argv=None) -> None:
             seconds = time.perf_counter() - t0
         report("Figure 3 (CPO, PPPO, random)", results, seconds, args.iterations, 5000,
                args.workers, 600.0)
+        rows = ex.summarize(results)     # the metrics of the runs just timed, old and honest
+        print(ex.format_table(rows, ["algo", "frac_within_limit", "max_safe_return", "max_return",
+                                     "n_solved", "final_return", "final_cost", "solved_final",
+                                     "n_collapsed"]))
     if not args.skip_grid:
         grid = ex.grid_from_dict(ex.report_grid(args.grid_iterations, range(args.grid_seeds)))
         specs = grid.specs()
