@@ -444,7 +444,7 @@ class LeanCartPoleVectorEnv(CartPoleVectorEnv):
             raise RuntimeError("call reset before step")
         if (a.shape == (self.num_envs,) and self.num_envs <= self.SCALAR_LOOP_MAX
                 and self.kinematics_integrator == "euler"):
-            return self._step_scalar(a, action)      # checks the values itself, in its loop
+            return self._step_scalar(a)              # checks the values itself, in its loop
         if a.shape != (self.num_envs,) or not np.all((a == 0) | (a == 1)):
             raise ValueError(f"CartPole actions must be {self.num_envs} values in {{0, 1}}, "
                              f"got {action!r}")
@@ -496,7 +496,7 @@ class LeanCartPoleVectorEnv(CartPoleVectorEnv):
     same IEEE double operations in the same order, so the same numbers), which beats a few dozen
     numpy calls on arrays of five entries."""
 
-    def _step_scalar(self, a: np.ndarray, action=None):
+    def _step_scalar(self, a: np.ndarray):
         g, mp, tm, ln, pml = (self.gravity, self.masspole, self.total_mass, self.length,
                               self.polemass_length)
         fm, tau, xt, tt = self.force_mag, self.tau, self.x_threshold, self.theta_threshold_radians
@@ -504,7 +504,7 @@ class LeanCartPoleVectorEnv(CartPoleVectorEnv):
         for ai in acts:       # before any state changes, the check step() makes for arrays
             if ai != 0 and ai != 1:
                 raise ValueError(f"CartPole actions must be {self.num_envs} values in {{0, 1}}, "
-                                 f"got {action if action is not None else a!r}")
+                                 f"got {a!r}")
         rows, term = [], []
         for (x, x_dot, theta, theta_dot), ai in zip(self.state.T.tolist(), acts):
             force = fm if ai == 1 else -fm

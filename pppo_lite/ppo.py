@@ -64,8 +64,8 @@ from torch import nn
 
 from pppo_lite import cmdp, core
 
-__all__ = ["PPOConfig", "ActorCritic", "clip_surrogate", "clip_surrogate_grad", "value_loss", "normalize",
-           "advantages", "ppo_update", "make_env", "train"]
+__all__ = ["PPOConfig", "ActorCritic", "clip_surrogate", "clip_surrogate_grad", "value_loss",
+           "normalize", "advantages", "ppo_update", "make_env", "train"]
 
 
 # --------------------------------------------------------------------------------------------

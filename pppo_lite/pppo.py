@@ -179,8 +179,9 @@ class PPPOConfig:
     False (the default) uses the hand-written numpy backward pass of the report's network
     (:func:`pppo_lite.core.numpy_backward`, :func:`pppo_lite.ppo.clip_surrogate_grad`) where it
     applies (finite actions, no entropy bonus): the same gradients to float32 rounding
-    (``tests/test_pppo.py``), about 2-4 times faster on this tiny network, where torch's per-call
-    overhead dominates. The optimizers (Adam, SGD) are torch's either way."""
+    (``tests/test_pppo.py``), and 1.4-1.75 times faster per iteration at k = 5-20 on this tiny
+    network, where torch's per-call overhead dominates. The optimizers (Adam, SGD) are torch's
+    either way. The two settings' runs agree for tens of iterations, then part (chaos)."""
 
     def __post_init__(self):
         if not isinstance(self.env_id, str) or not self.env_id:
@@ -693,28 +694,29 @@ def pppo_iteration(agent: PPPOAgent, policy_opt: torch.optim.Optimizer,
         if cfg.projection == "kl":
             direction = kl_direction(agent, data.obs, cost_grad, cfg.kl_damping, cfg.cg_iters,
                                      dist_k=dist_k)
-        for step in range(cfg.policy_iters if not fast else 0):    # PPO-clip with Adam
-            if step == 0:
-                logp, dist = logp_k, dist_graph
-            else:
-                if cfg.entropy_coef > 0:
-                    logp, dist = agent.log_prob_and_dist(data.obs, data.act)
-                else:
-                    logp = agent.policy.log_prob(data.obs, data.act)
-            obj, clip_info = clip_surrogate(logp, data.logp_old, data.adv, cfg.clip_eps)
-            loss = -obj
-            if cfg.entropy_coef > 0:
-                loss = loss - cfg.entropy_coef * _entropy(dist, agent.continuous)
-            loss = core.check_finite("PPO-clip loss", loss, iteration)
-            policy_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            policy_opt.step()
         if fast:                         # the same steps, gradients by the numpy backward pass
             for step in range(cfg.policy_iters):
                 obj, clip_info = _numpy_ppo_step(agent, policy_opt, arrays, cfg.clip_eps,
                                                  iteration, pass_k if step == 0 else None)
+        else:
+            logp, dist = logp_k, dist_graph
+            for step in range(cfg.policy_iters):                    # PPO-clip with Adam
+                if step > 0:
+                    if cfg.entropy_coef > 0:
+                        logp, dist = agent.log_prob_and_dist(data.obs, data.act)
+                    else:
+                        logp = agent.policy.log_prob(data.obs, data.act)
+                obj, clip_info = clip_surrogate(logp, data.logp_old, data.adv, cfg.clip_eps)
+                loss = -obj
+                if cfg.entropy_coef > 0:
+                    loss = loss - cfg.entropy_coef * _entropy(dist, agent.continuous)
+                loss = core.check_finite("PPO-clip loss", loss, iteration)
+                policy_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                policy_opt.step()
+            obj = float(obj.detach())
         info.update(clip_frac=clip_info["clip_frac"], approx_kl=clip_info["approx_kl"],
-                    surrogate=float(obj.detach() if isinstance(obj, torch.Tensor) else obj))
+                    surrogate=obj)
         theta_ppo = flat_params(agent.policy)
         theta_new = theta_ppo
         if cfg.projection != "none":                                # Eq. (P2), anchored at theta_k
@@ -795,15 +797,20 @@ def _numpy_policy_batch(data: BatchTensors) -> tuple:
     return obs, np.arange(len(act)), act, data.logp_old.numpy(), data.adv.numpy()
 
 
+def _log_softmax(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (log pi(.|s), pi(.|s)) of a batch of logits, shifted by their row maximum."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    ez = np.exp(z)
+    total = ez.sum(axis=1, keepdims=True)
+    return z - np.log(total), ez / total
+
+
 def _numpy_log_probs(agent: PPPOAgent, arrays: tuple) -> tuple:
     """Return (log pi(a|s), pi(.|s), log pi(.|s), the backward cache) at the current theta."""
     obs, rows, act = arrays[:3]
     logits, cache = core.numpy_forward_cached(agent.policy.logits_net, obs)
-    z = logits - logits.max(axis=1, keepdims=True)
-    ez = np.exp(z)
-    total = ez.sum(axis=1, keepdims=True)
-    logp_all = z - np.log(total)
-    return logp_all[rows, act], ez / total, logp_all, cache
+    logp_all, probs = _log_softmax(logits)
+    return logp_all[rows, act], probs, logp_all, cache
 
 
 def _logp_backward(arrays: tuple, fwd: tuple, g_logp: np.ndarray) -> list[np.ndarray]:
@@ -827,9 +834,7 @@ def _numpy_cost_grad(agent: PPPOAgent, data: BatchTensors, arrays: tuple, fwd: t
 
 def _numpy_step_kl(agent: PPPOAgent, obs: np.ndarray, logp_all_k: np.ndarray) -> float:
     """mean_s KL(pi_k(.|s) || pi_theta(.|s)) as :func:`_step_kl`, by the numpy forward pass."""
-    logits = core.numpy_forward(agent.policy.logits_net, obs)
-    z = logits - logits.max(axis=1, keepdims=True)
-    logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+    logp_all = _log_softmax(core.numpy_forward(agent.policy.logits_net, obs))[0]
     return float((np.exp(logp_all_k) * (logp_all_k - logp_all)).sum(1).mean())
 
 
@@ -871,8 +876,8 @@ def _numpy_value_fit(agent: PPPOAgent, value_opt: torch.optim.Optimizer, data: B
             out, cache = core.numpy_forward_cached(head, feat)
             err = out[:, 0] - target
             loss += float(err @ err) / n
-            for p, g in zip(head.parameters(), core.numpy_backward(cache, (2.0 / n) * err[:, None])):
-                grads[id(p)] = g
+            head_grads = core.numpy_backward(cache, (2.0 / n) * err[:, None])
+            grads.update((id(p), g) for p, g in zip(head.parameters(), head_grads))
         core.check_finite("value loss", loss, iteration)
         value_opt.zero_grad(set_to_none=True)
         for p in agent.value_parameters():
