@@ -19,10 +19,12 @@ Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned
 holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig fields of the
 preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
 
-Measured (tuned preset, 400 iterations; solved and kept): 3 of seeds 0-9 (0, 5, 7) and 3 of
-seeds 10-19; with ``--set autograd=True`` 8 of seeds 0-9 (the seeds the preset was tuned on) and
-2 of 10-19. Median time to first solve 1.3-2.4 s. Violations, not time, decide: a failing seed
-has 1-8% of its iterations over C_max, or its return decays under 175 late in training.
+Measured (tuned preset, 400 iterations, 20 episodes per batch; solved and kept): 15 of seeds
+0-19 (the seeds the preset was chosen on) and 13 of the fresh seeds 20-39; the previous preset
+(5 episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0 fallback_lr=0.001``) 6 of
+0-19 and 6 of 20-39. Median time to first solve about 2 s. What fails: a seed that settles where
+the cart drifts right (return about 90, cost about 62, just under the projection's target), and
+single violating batches (one in the last 80 iterations already breaks "kept").
 """
 import argparse
 import ast

@@ -238,33 +238,39 @@ class PPPOConfig:
 #: The report's hyperparameters (Section 4), exactly the defaults.
 REPORT_PRESET = PPPOConfig()
 #: Tuned for the chapter's goal (``benchmarks/pppo_goal.py``). Where it differs from the report's,
-#: and why: ``policy_lr`` 0.01 instead of 0.001 (with 0.001 no seed reaches a return of 175 in
-#: 300 iterations); ``cost_margin`` 30 and ``cost_margin_se`` 2.33 (project onto C_max minus a
-#: margin that grows with the spread of the episode costs: the 5-episode estimate of J[C] is so
-#: noisy that a policy sitting on C_max itself violates in about half of its batches, and the
-#: linear prediction of the next batch's J[C] is off by 15-30 on average; with 15 instead of 30,
-#: 5 of seeds 0-9 met the goal at 400 iterations, most failing on 5-6 violating batches, with 30,
-#: 8 of 10);
-#: ``cost_se_window`` 5 (that spread pooled over the last 5 batches: from one batch's 5 episodes
-#: it jumps whenever one episode drifts right, the target fell to about 0 and the projection asked
-#: for a cut in J[C] the linear model cannot deliver, which is how the earlier preset collapsed
-#: seeds late in training); ``max_kl`` 0.02 (a trust region on the whole update: the collapses and
-#: most violations followed projections or fallbacks with a KL of 0.05-0.27 from pi_k, where the
-#: predicted J[C] was off by 100); ``max_step`` 0.5; ``anneal_lr`` (gamma_p decays linearly to 0,
-#: so late steps are small); ``n_iters`` 400. Tried and not adopted (``benchmarks/pppo_goal.py``,
-#: seeds solved and kept): ``cost_deadband`` 20 with ``cost_margin`` 40 (the projection asks a safe
-#: batch above the target only for the part of the gap beyond 20; this fixes seed 2's decay) gave
-#: 4/5 of seeds 0-4 at 400 iterations, 3/5 at 800, 2/5 of seeds 5-9 at 400 and 1/5 at 800 (this
-#: preset: 4/5, 1/5, 4/5, 2/5); ``cost_recovery`` 0 (no cut asked at all) kept the return of all four
-#: seeds tried but violated in 3-6 of 400 iterations; on seeds 2 and 8, ``entropy_coef`` 0.01
-#: fixed 8 but not 2, and 10 episodes per batch, ``cost_adv="rtg"`` or ``max_kl`` 0.01 neither;
-#: without ``anneal_lr`` 2/5 of seeds 0-4 at 400. All of the above was measured with torch autograd
-#: gradients (``autograd=True``), and it is what tuning on seeds 0-9 selected: on fresh seeds 10-19
-#: that run meets the goal on 2 of 10. With the numpy backward pass (the default since; the same
-#: gradients to float32 rounding, so a run agrees with autograd for about 60 iterations, then parts)
-#: the preset meets it on 3 of seeds 0-9 and 3 of seeds 10-19 (``benchmarks/pppo_goal.py --seeds``).
-TUNED_PRESET = PPPOConfig(n_iters=400, policy_lr=0.01, cost_margin=30.0, cost_margin_se=2.33,
-                          cost_se_window=5, max_kl=0.02, max_step=0.5, anneal_lr=True)
+#: and why: ``episodes_per_batch`` 20 instead of 5 (J[C] and g_C are then 20-episode estimates:
+#: with 5, the margin needed against their noise, 30 + 2.33 SE, put the projection's target at
+#: about 30-50, and a seed that met it by falling over sooner stayed there; with 20 the same z SE
+#: is half as large and the target is about 60-80); ``policy_lr`` 0.01 instead of 0.001 (with
+#: 0.001 no seed reaches a return of 175 in 300 iterations); ``cost_margin`` 10 and
+#: ``cost_margin_se`` 2.33 (project onto C_max minus a margin that grows with the spread of the
+#: episode costs, so that a batch of the projected policy stays under C_max with probability
+#: about 99%); ``cost_se_window`` 5 (that spread pooled over
+#: the last 5 batches: one batch's alone jumps whenever one episode drifts right); ``max_kl`` 0.02
+#: (a trust region on the whole update: collapses and violations followed projections or
+#: fallbacks with a KL of 0.05-0.27 from pi_k, where the predicted J[C] was off by 100);
+#: ``max_step`` 0.5; ``fallback_lr`` 0.01 (violations came in runs of 5-15 batches: with 0.001 a
+#: fallback lowers the predicted J[C] by 0.001 ||g_C||^2, 2 when ||g_C|| is 44; 15 of seeds 0-19
+#: against 14 with 0.001, within the noise); ``anneal_lr``
+#: (gamma_p decays linearly to 0, so late steps are small); ``n_iters`` 400.
+#:
+#: Measured with ``benchmarks/pppo_goal.py --seeds ...`` (solved and kept, 400 iterations): 15 of
+#: seeds 0-19, the seeds these settings were chosen on, and 13 of the fresh seeds 20-39. The
+#: previous preset (5 episodes per batch, ``cost_margin`` 30, ``fallback_lr`` 0.001) met it on 6 of
+#: seeds 0-19. What still fails: a seed that settles where the cart drifts right (return about
+#: 90, cost about 62, just under the target, the projection firing every iteration), and single
+#: violating batches late in training. Tried on seeds 0-19 with 20 episodes per batch and not
+#: adopted (seeds solved and kept): 10 episodes per batch 5/10 of seeds 0-9; the KL projection
+#: 0/10 (10 episodes); ``clip_eps`` 0.2 8/20; ``cost_margin`` 0 7/20; ``policy_lr`` 0.02 6/20;
+#: ``cost_margin_se`` 1.64 12/20; ``max_kl`` 0.01 11/20; ``cost_se_window`` 10 10/20;
+#: ``cost_lam`` 1 9/20; resetting Adam's moments every iteration 5/20; ``n_iters`` 600 15/20;
+#: ``lam`` 0.98 16/20 (within the noise of 15, so not adopted). Earlier, with 5 episodes per batch
+#: and torch autograd gradients: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef`` 0.01,
+#: ``cost_adv="rtg"`` fixed no more seeds than they broke, and tuning on seeds 0-9 had selected a
+#: preset that met the goal on 8 of them but 2 of the fresh seeds 10-19.
+TUNED_PRESET = PPPOConfig(n_iters=400, episodes_per_batch=20, policy_lr=0.01, cost_margin=10.0,
+                          cost_margin_se=2.33, cost_se_window=5, max_kl=0.02, max_step=0.5,
+                          fallback_lr=0.01, anneal_lr=True)
 #: PPPO on continuous actions, for ``benchmarks/pppo_circle.py``: the CPO paper's Circle task on
 #: the numpy Point robot (``PointCircle-v0``, C_max = 5, gamma = 0.995, 65-step episodes, a 2-d
 #: box of actions) with the Gaussian head. A random start costs J[C] of about 10-40, so most early
