@@ -20,11 +20,12 @@ holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig 
 preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
 
 Measured (tuned preset, 400 iterations, 20 episodes per batch; solved and kept): 15 of seeds
-0-19 (the seeds the preset was chosen on) and 13 of the fresh seeds 20-39; the previous preset
-(5 episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0 fallback_lr=0.001``) 6 of
-0-19 and 6 of 20-39. Median time to first solve about 2 s. What fails: a seed that settles where
-the cart drifts right (return about 90, cost about 62, just under the projection's target), and
-single violating batches (one in the last 80 iterations already breaks "kept").
+0-19 (the seeds the preset was chosen on), 13 of the fresh seeds 20-39 and 10 of 40-59; the
+previous preset (5 episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0
+fallback_lr=0.001``) 6 of 0-19, 6 of 20-39 and 8 of 40-59. Median time to first solve about
+2 s. What fails: violating batches (1-6% of a failing seed's iterations; one in the last 80
+iterations already breaks "kept"), and a seed that settles at a return of about 90 and a cost
+of about 62, just under the projection's target.
 """
 import argparse
 import ast

@@ -255,11 +255,13 @@ REPORT_PRESET = PPPOConfig()
 #: (gamma_p decays linearly to 0, so late steps are small); ``n_iters`` 400.
 #:
 #: Measured with ``benchmarks/pppo_goal.py --seeds ...`` (solved and kept, 400 iterations): 15 of
-#: seeds 0-19, the seeds these settings were chosen on, and 13 of the fresh seeds 20-39. The
-#: previous preset (5 episodes per batch, ``cost_margin`` 30, ``fallback_lr`` 0.001) met it on 6 of
-#: seeds 0-19. What still fails: a seed that settles where the cart drifts right (return about
-#: 90, cost about 62, just under the target, the projection firing every iteration), and single
-#: violating batches late in training. Tried on seeds 0-19 with 20 episodes per batch and not
+#: seeds 0-19, the seeds these settings were chosen on, and 13 of the fresh seeds 20-39 and 10 of
+#: 40-59 (23 of 40 fresh seeds). The previous preset (5 episodes per batch, ``cost_margin`` 30,
+#: ``fallback_lr`` 0.001) met it on 6 of seeds 0-19, 6 of 20-39 and 8 of 40-59. What still
+#: fails: violating batches (1-6% of the iterations of a failing seed, sometimes 10 in a row; one
+#: in the last 80 iterations already breaks "kept"), and a seed that settles where the pole falls
+#: after about 90 steps at a cost of about 62, just under the target, the projection firing every
+#: iteration. Tried on seeds 0-19 with 20 episodes per batch and not
 #: adopted (seeds solved and kept): 10 episodes per batch 5/10 of seeds 0-9; the KL projection
 #: 0/10 (10 episodes); ``clip_eps`` 0.2 8/20; ``cost_margin`` 0 7/20; ``policy_lr`` 0.02 6/20;
 #: ``cost_margin_se`` 1.64 12/20; ``max_kl`` 0.01 11/20; ``cost_se_window`` 10 10/20;
