@@ -269,7 +269,9 @@ REPORT_PRESET = PPPOConfig()
 #: ``lam`` 0.98 16/20 (within the noise of 15, so not adopted); ``value_iters`` 20 4/20, 2 8/20;
 #: ``policy_iters`` 10 5/20, 3 14/20; ``max_step`` None 10/20; 40 episodes with ``cost_margin`` 5
 #: 15/20 (median first solve 7.6 s); ``cost_lam`` 0.9 10/20, 0.8 5/20; ending the GAE recursions
-#: at the 200-step time limit instead of bootstrapping there 3/20. Earlier, with 5 episodes per
+#: at the 200-step time limit instead of bootstrapping there 3/20; ``cost_margin`` 20 13/20; a
+#: fallback whose step size the linear model sets to reach the target, (J[C] - target) / ||g_C||^2,
+#: 13/20 (no more runs of violating batches, but more single ones). Earlier, with 5 episodes per
 #: batch and torch autograd gradients: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef`` 0.01,
 #: ``cost_adv="rtg"`` fixed no more seeds than they broke, and tuning on seeds 0-9 had selected a
 #: preset that met the goal on 8 of them but 2 of the fresh seeds 10-19.
