@@ -245,14 +245,13 @@ REPORT_PRESET = PPPOConfig()
 #: 0.001 no seed reaches a return of 175 in 300 iterations); ``cost_margin`` 10 and
 #: ``cost_margin_se`` 2.33 (project onto C_max minus a margin that grows with the spread of the
 #: episode costs, so that a batch of the projected policy stays under C_max with probability
-#: about 99%); ``cost_se_window`` 5 (that spread pooled over
-#: the last 5 batches: one batch's alone jumps whenever one episode drifts right); ``max_kl`` 0.02
-#: (a trust region on the whole update: collapses and violations followed projections or
-#: fallbacks with a KL of 0.05-0.27 from pi_k, where the predicted J[C] was off by 100);
-#: ``max_step`` 0.5; ``fallback_lr`` 0.01 (violations came in runs of 5-15 batches: with 0.001 a
-#: fallback lowers the predicted J[C] by 0.001 ||g_C||^2, 2 when ||g_C|| is 44; 15 of seeds 0-19
-#: against 14 with 0.001, within the noise); ``anneal_lr``
-#: (gamma_p decays linearly to 0, so late steps are small); ``n_iters`` 400.
+#: about 99%); ``cost_se_window`` 5 (that spread pooled over the last 5 batches: one batch's
+#: alone jumps whenever one episode drifts right); ``max_kl`` 0.02 (a trust region on the whole
+#: update: collapses and violations followed projections or fallbacks with a KL of 0.05-0.27
+#: from pi_k, where the predicted J[C] was off by 100); ``max_step`` 0.5; ``fallback_lr`` 0.01
+#: (violations came in runs of 5-15 batches: with 0.001 a fallback lowers the predicted J[C] by
+#: 0.001 ||g_C||^2, 2 when ||g_C|| is 44; 15 of seeds 0-19 against 14 with 0.001, within the
+#: noise); ``anneal_lr`` (gamma_p decays linearly to 0, so late steps are small); ``n_iters`` 400.
 #:
 #: Measured with ``benchmarks/pppo_goal.py --seeds ...`` (solved and kept, 400 iterations): 15 of
 #: seeds 0-19, the seeds these settings were chosen on, and 13 of the fresh seeds 20-39 and 10 of
@@ -261,20 +260,21 @@ REPORT_PRESET = PPPOConfig()
 #: fails: violating batches (1-6% of the iterations of a failing seed, sometimes 10 in a row; one
 #: in the last 80 iterations already breaks "kept"), and a seed that settles where the pole falls
 #: after about 90 steps at a cost of about 62, just under the target, the projection firing every
-#: iteration. Tried on seeds 0-19 with 20 episodes per batch and not
-#: adopted (seeds solved and kept): 10 episodes per batch 5/10 of seeds 0-9; the KL projection
-#: 0/10 (10 episodes); ``clip_eps`` 0.2 8/20; ``cost_margin`` 0 7/20; ``policy_lr`` 0.02 6/20;
-#: ``cost_margin_se`` 1.64 12/20; ``max_kl`` 0.01 11/20; ``cost_se_window`` 10 10/20;
-#: ``cost_lam`` 1 9/20; resetting Adam's moments every iteration 5/20; ``n_iters`` 600 15/20;
-#: ``lam`` 0.98 16/20 (within the noise of 15, so not adopted); ``value_iters`` 20 4/20, 2 8/20;
-#: ``policy_iters`` 10 5/20, 3 14/20; ``max_step`` None 10/20; 40 episodes with ``cost_margin`` 5
-#: 15/20 (median first solve 7.6 s); ``cost_lam`` 0.9 10/20, 0.8 5/20; ending the GAE recursions
-#: at the 200-step time limit instead of bootstrapping there 3/20; ``cost_margin`` 20 13/20; a
-#: fallback whose step size the linear model sets to reach the target, (J[C] - target) / ||g_C||^2,
-#: 13/20 (no more runs of violating batches, but more single ones). Earlier, with 5 episodes per
-#: batch and torch autograd gradients: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef`` 0.01,
-#: ``cost_adv="rtg"`` fixed no more seeds than they broke, and tuning on seeds 0-9 had selected a
-#: preset that met the goal on 8 of them but 2 of the fresh seeds 10-19.
+#: iteration.
+#:
+#: Tried and not adopted (seeds solved and kept). With 10 episodes per batch (``cost_margin`` 30
+#: or 15, ``fallback_lr`` 0.001): 5 of seeds 0-9, and 0 of 10 with the KL projection. With this
+#: preset as the base, on seeds 0-19: ``clip_eps`` 0.2 8; ``cost_margin`` 0 7, 20 13;
+#: ``policy_lr`` 0.02 6; ``cost_margin_se`` 1.64 12; ``max_kl`` 0.01 11; ``cost_se_window`` 10
+#: 10; ``cost_lam`` 1 9, 0.9 10, 0.8 5; ``lam`` 0.98 16 (within the noise of 15); ``value_iters``
+#: 20 4, 2 8; ``policy_iters`` 10 5, 3 14; ``max_step`` None 10; ``n_iters`` 600 15; 40 episodes
+#: with ``cost_margin`` 5 15 (median first solve 7.6 s); Adam's moments reset every iteration 5;
+#: ending the GAE recursions at the 200-step time limit instead of bootstrapping there 3; a
+#: fallback whose step the linear model sizes to reach the target, (J[C] - target) / ||g_C||^2,
+#: 13 (no more runs of violating batches, but more single ones). Earlier, with 5 episodes per
+#: batch and torch autograd gradients: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef``
+#: 0.01, ``cost_adv="rtg"`` fixed no more seeds than they broke, and tuning on seeds 0-9 had
+#: selected a preset that met the goal on 8 of them but 2 of the fresh seeds 10-19.
 TUNED_PRESET = PPPOConfig(n_iters=400, episodes_per_batch=20, policy_lr=0.01, cost_margin=10.0,
                           cost_margin_se=2.33, cost_se_window=5, max_kl=0.02, max_step=0.5,
                           fallback_lr=0.01, anneal_lr=True)

@@ -457,10 +457,12 @@ class SDQNConfig:
     35.5 / 19.2 / 21.3 / 19.7 (4 of 5). No margin: 12 of 15 seeds, and seed 5's cost is near
     the limit. Clipping without double_q gave 4 of 5 and 3 of 5 (the benchmark's docstring)."""
     cost_bounds: tuple | None = (0.0, 1.0)
-    """(c_lo, c_hi): the range of the per-step cost; (0.0, 1.0), the default, holds for the
-    registered CartPole costs (indicators). When given, Q_C's target is clipped to what a sum
-    of n in [1, sum_{k < H - t} gamma^k] (discounted) steps of such costs can be:
-    [min(c_lo, c_lo n_max), max(c_hi, c_hi n_max)], and :func:`train` raises ValueError on a
+    """(c_lo, c_hi): the range of the per-step cost. The default (0.0, 1.0) holds for every
+    registered env: their costs are indicators, and PointGather's count of bombs caught is 0 or
+    1 per step with its defaults (objects 2 apart on a grid, caught within a distance < 1, so no
+    step catches two; a larger ``catch_range`` needs a wider range). When given, Q_C's target is
+    clipped to what a sum of n in [1, sum_{k < H - t} gamma^k] (discounted) steps of such costs
+    can be, [min(c_lo, c_lo n_max), max(c_hi, c_hi n_max)], and :func:`train` raises ValueError on a
     cost outside (c_lo, c_hi) (an env with other costs must set its range or None); None leaves
     the target unclipped (see ``clip_q_t`` for the measurements)."""
     double_q: bool = True

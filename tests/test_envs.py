@@ -138,6 +138,21 @@ def test_gather_layout_is_on_rllabs_grid_and_away_from_the_start():
         assert xy <= {tuple(c) for c in cells}
 
 
+def test_gather_step_catches_at_most_one_object_so_its_cost_is_an_indicator():
+    """sDQN's default cost_bounds (0, 1) relies on it: two grid cells lie at least 2 apart, so
+    no point is within catch_range = 1 (strict) of both, and a step costs 0 or 1."""
+    cells = point.gather_grid()
+    d2 = ((cells[:, None, :] - cells[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    assert d2.min() >= (2 * point.GATHER_DEFAULTS["catch_range"]) ** 2
+    env = PointGatherVectorEnv(num_envs=64, horizon=15)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    costs = np.concatenate([env.step(env.action_space.sample())[4]["step_cost"]
+                            for _ in range(300)])
+    assert costs.max() == 1.0 and set(np.unique(costs)) == {0.0, 1.0}
+
+
 # ----------------------------------------------------------------------- vector vs scalar
 @pytest.mark.parametrize("scalar_cls, vector_cls", [(PointCircleEnv, PointCircleVectorEnv),
                                                     (PointGatherEnv, PointGatherVectorEnv)])
