@@ -238,44 +238,68 @@ class PPPOConfig:
 #: The report's hyperparameters (Section 4), exactly the defaults.
 REPORT_PRESET = PPPOConfig()
 #: Tuned for the chapter's goal (``benchmarks/pppo_goal.py``). Where it differs from the report's,
-#: and why: ``episodes_per_batch`` 20 instead of 5 (J[C] and g_C are then 20-episode estimates:
+#: and why: ``episodes_per_batch`` 60 instead of 5 (J[C] and g_C are then 60-episode estimates:
 #: with 5, the margin needed against their noise, 30 + 2.33 SE, put the projection's target at
-#: about 30-50, and a seed that met it by falling over sooner stayed there; with 20 the same z SE
-#: is half as large and the target is about 60-80); ``policy_lr`` 0.01 instead of 0.001 (with
-#: 0.001 no seed reaches a return of 175 in 300 iterations); ``cost_margin`` 10 and
-#: ``cost_margin_se`` 2.33 (project onto C_max minus a margin that grows with the spread of the
-#: episode costs, so that a batch of the projected policy stays under C_max with probability
-#: about 99%); ``cost_se_window`` 5 (that spread pooled over the last 5 batches: one batch's
-#: alone jumps whenever one episode drifts right); ``max_kl`` 0.02 (a trust region on the whole
-#: update: collapses and violations followed projections or fallbacks with a KL of 0.05-0.27
-#: from pi_k, where the predicted J[C] was off by 100); ``max_step`` 0.5; ``fallback_lr`` 0.01
-#: (violations came in runs of 5-15 batches: with 0.001 a fallback lowers the predicted J[C] by
-#: 0.001 ||g_C||^2, 2 when ||g_C|| is 44; 15 of seeds 0-19 against 14 with 0.001, within the
-#: noise); ``anneal_lr`` (gamma_p decays linearly to 0, so late steps are small); ``n_iters`` 400.
+#: about 30-50, and a seed that met it by falling over sooner stayed there; each tripling of the
+#: batch cuts the same z SE by about 1.7 and lifts the target towards C_max - 10, see below);
+#: ``policy_lr`` 0.01 instead of 0.001 (with 0.001 no seed reaches a return of 175 in 300
+#: iterations); ``cost_margin`` 10 and ``cost_margin_se`` 2.33 (project onto C_max minus a margin
+#: that grows with the spread of the episode costs, so that a batch of the projected policy stays
+#: under C_max with probability about 99%); ``cost_se_window`` 5 (that spread pooled over the last
+#: 5 batches: one batch's alone jumps whenever one episode drifts right); ``max_kl`` 0.02 (a trust
+#: region on the whole update: collapses and violations followed projections or fallbacks with a
+#: KL of 0.05-0.27 from pi_k, where the predicted J[C] was off by 100); ``max_step`` 0.5;
+#: ``fallback_lr`` 0.01 (violations came in runs of 5-15 batches: with 0.001 a fallback lowers the
+#: predicted J[C] by 0.001 ||g_C||^2, 2 when ||g_C|| is 44); ``anneal_lr`` (gamma_p decays
+#: linearly to 0, so late steps are small); ``n_iters`` 400.
 #:
-#: Measured with ``benchmarks/pppo_goal.py --seeds ...`` (solved and kept, 400 iterations): 15 of
-#: seeds 0-19, the seeds these settings were chosen on, and 13 of the fresh seeds 20-39 and 10 of
-#: 40-59 (23 of 40 fresh seeds). The previous preset (5 episodes per batch, ``cost_margin`` 30,
-#: ``fallback_lr`` 0.001) met it on 6 of seeds 0-19, 6 of 20-39 and 8 of 40-59. What still
-#: fails: violating batches (1-6% of the iterations of a failing seed, sometimes 10 in a row; one
-#: in the last 80 iterations already breaks "kept"), and a seed that settles where the pole falls
-#: after about 90 steps at a cost of about 62, just under the target, the projection firing every
-#: iteration.
+#: Measured with ``benchmarks/pppo_goal.py --seeds ...`` (solved and kept, 400 iterations), by
+#: batch size, everything else as here:
 #:
-#: Tried and not adopted (seeds solved and kept). With 10 episodes per batch (``cost_margin`` 30
-#: or 15, ``fallback_lr`` 0.001): 5 of seeds 0-9, and 0 of 10 with the KL projection. With this
-#: preset as the base, on seeds 0-19: ``clip_eps`` 0.2 8; ``cost_margin`` 0 7, 20 13;
-#: ``policy_lr`` 0.02 6; ``cost_margin_se`` 1.64 12; ``max_kl`` 0.01 11; ``cost_se_window`` 10
-#: 10; ``cost_lam`` 1 9, 0.9 10, 0.8 5; ``lam`` 0.98 16 (within the noise of 15); ``value_iters``
-#: 20 4, 2 8; ``policy_iters`` 10 5, 3 14; ``max_step`` None 10; ``n_iters`` 600 15; 40 episodes
-#: with ``cost_margin`` 5 15 (median first solve 7.6 s); Adam's moments reset every iteration 5;
+#: ====================  ============  ===========  ===========
+#: episodes per batch    seeds 0-19    seeds 20-39  seeds 40-59
+#: ====================  ============  ===========  ===========
+#: 60 (this preset)      19            18           17
+#: 40                    18            17
+#: 20 (session 5)        15            13           10
+#: ====================  ============  ===========  ===========
+#:
+#: (the other settings were chosen on seeds 0-19 with 20 episodes; the batch size on 0-19 too.)
+#: Larger batches mainly remove the seeds that settle where the pole falls after about 90-110
+#: steps at a cost of about 62-70, just under the projection's target, with the projection firing
+#: every iteration: every seed passes through that regime (seed 0 with 20 episodes from
+#: iteration 40 to 95, its ||g_C|| 300-470 against 50 after), and a smaller standard error lifts
+#: the target above it and lets the return grow out of it before the learning rate has decayed.
+#: The median time to a first solve grows with the batch: 3.3 s on seeds 0-4 with 60 episodes,
+#: 2.2 s with 20 (the goal: under 20 s). What still fails with 60 (6 of the 60 seeds):
+#: violating batches (1.5-4% of the iterations of seeds 18, 32 and 37, so "solved" fails), two
+#: seeds (40, 45) still settled at a return of about 106 and a cost of 70-75, and one (59) that
+#: never reached a return of 175.
+#: The previous preset (5 episodes per batch, ``cost_margin`` 30, ``fallback_lr`` 0.001) met the
+#: goal on 6 of seeds 0-19, 6 of 20-39 and 8 of 40-59.
+#:
+#: Tried and not adopted (seeds solved and kept). With 60 or 40 episodes per batch: ``policy_lr``
+#: 0.02 with 40 episodes 8 of seeds 0-19. With 20 episodes per batch, on seeds 0-19 (15 for the
+#: 20-episode base): ``clip_eps`` 0.2 8; ``cost_margin`` 0 7, 20 13; a fixed margin without the SE
+#: term, ``cost_margin`` 25 8, 30 9 (violations of 1-5% while the spread of the episode costs is
+#: large); ``policy_lr`` 0.02 6; ``cost_margin_se`` 1.64 12; ``max_kl`` 0.01 11;
+#: ``cost_se_window`` 10 10; ``cost_lam`` 1 9, 0.9 10, 0.8 5; ``lam`` 0.98 16 (within the noise);
+#: ``value_iters`` 20 4, 2 8; ``policy_iters`` 10 5, 3 14; ``max_step`` None 10; ``n_iters`` 600
+#: 15; ``anneal_lr`` False 11; ``entropy_coef`` 0.01 12; ``cost_recovery`` 0.5 13;
+#: ``cost_deadband`` 10 10; ``normalize_adv`` False 12; Adam's moments reset every iteration 5;
 #: ending the GAE recursions at the 200-step time limit instead of bootstrapping there 3; a
-#: fallback whose step the linear model sizes to reach the target, (J[C] - target) / ||g_C||^2,
-#: 13 (no more runs of violating batches, but more single ones). Earlier, with 5 episodes per
-#: batch and torch autograd gradients: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef``
-#: 0.01, ``cost_adv="rtg"`` fixed no more seeds than they broke, and tuning on seeds 0-9 had
-#: selected a preset that met the goal on 8 of them but 2 of the fresh seeds 10-19.
-TUNED_PRESET = PPPOConfig(n_iters=400, episodes_per_batch=20, policy_lr=0.01, cost_margin=10.0,
+#: fallback whose step the linear model sizes to reach the target 13; a reward discount of 0.99
+#: for the reward advantages and critic 5; a time-aware critic (the value heads also read
+#: 1 - t/200, no bootstrap at the limit) 9. The last two answer a real defect that is left in:
+#: with gamma = 1, no time in the input and bootstrapping at the limit, the reward critic chases
+#: an unbounded infinite-horizon return (seed 1's mean V passed 590 while returns stay <= 200),
+#: yet both bounded critics met the goal on fewer seeds. With 10 episodes per batch
+#: (``cost_margin`` 30 or 15, ``fallback_lr`` 0.001): 5 of seeds 0-9, and 0 of 10 with the KL
+#: projection. Earlier, with 5 episodes per batch and torch autograd gradients:
+#: ``cost_deadband``, ``cost_recovery`` 0, ``entropy_coef`` 0.01, ``cost_adv="rtg"`` fixed no more
+#: seeds than they broke, and tuning on seeds 0-9 had selected a preset that met the goal on 8 of
+#: them but 2 of the fresh seeds 10-19.
+TUNED_PRESET = PPPOConfig(n_iters=400, episodes_per_batch=60, policy_lr=0.01, cost_margin=10.0,
                           cost_margin_se=2.33, cost_se_window=5, max_kl=0.02, max_step=0.5,
                           fallback_lr=0.01, anneal_lr=True)
 #: PPPO on continuous actions, for ``benchmarks/pppo_circle.py``: the CPO paper's Circle task on
