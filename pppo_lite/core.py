@@ -92,26 +92,21 @@ def check_finite(name: str, value, iteration: int):
 # --------------------------------------------------------------------------------------------
 # Seeding
 # --------------------------------------------------------------------------------------------
-_blas_threads: int | None = None
-
-
 def setup_torch(threads: int = 1) -> None:
     """Use ``threads`` intra-op threads in torch and in numpy's BLAS: the book's networks are
     tiny, so one thread is fastest and several runs can share the two cores without
     oversubscribing them.
 
     numpy's OpenBLAS otherwise starts a thread per core for every larger matrix product (PPPO's
-    GAE on a 60-episode batch is one): alone that buys nothing here (4.3 s against 4.4 s for 100
-    PPPO iterations), but two runs side by side then fight over the two cores and each took
-    15.2 s instead of 4.5 s (``experiment.run_all``'s two worker processes, the book's sweeps).
-    The BLAS limit holds for the whole process, as torch's does.
+    GAE on a 60-episode batch is one). On this 2-core machine, 100 PPPO iterations of a
+    60-episode batch took 4.4 s alone with OpenBLAS's 2 threads and 4.3 s with 1; two runs side by
+    side (``experiment.run_all``'s two worker processes) took 15.2 s each with 2 threads and 4.3 s
+    with 1. The BLAS limit covers the BLAS libraries loaded at the time of the call (scipy's own
+    OpenBLAS loads later than numpy's), so it is applied on every call, not once.
     """
-    global _blas_threads
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
-    if _blas_threads != threads:
-        threadpoolctl.threadpool_limits(threads, user_api="blas")
-        _blas_threads = threads
+    threadpoolctl.threadpool_limits(threads, user_api="blas")
 
 
 def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:

@@ -261,15 +261,17 @@ REPORT_PRESET = PPPOConfig()
 #: ====================  ============  ===========  ===========
 #: 60 (this preset)      19            18           17
 #: 40                    18            17
-#: 20 (session 5)        15            13           10
+#: 20 (previous preset)  15            13           10
 #: ====================  ============  ===========  ===========
 #:
 #: (the other settings were chosen on seeds 0-19 with 20 episodes; the batch size on 0-19 too.)
 #: Larger batches mainly remove the seeds that settle where the pole falls after about 90-110
-#: steps at a cost of about 62-70, just under the projection's target, with the projection firing
-#: every iteration: every seed passes through that regime (seed 0 with 20 episodes from
-#: iteration 40 to 95, its ||g_C|| 300-470 against 50 after), and a smaller standard error lifts
-#: the target above it and lets the return grow out of it before the learning rate has decayed.
+#: steps at a cost just under the projection's target (about 62 with 20 episodes, 70-75 with 60),
+#: with the projection firing every iteration. The seeds we traced pass through that regime
+#: (seed 0 with 20 episodes from iteration 40 to 95, its ||g_C|| 300-470 against 50 after; in
+#: chapter 6's figure all 5 seeds sit at a return near 110 around iterations 40-100), and a
+#: smaller standard error lifts the target and lets the return grow out of it before the
+#: learning rate has decayed.
 #: The median time to a first solve grows with the batch: 3.3 s on seeds 0-4 with 60 episodes,
 #: 2.2 s with 20 (the goal: under 20 s). What still fails with 60 (6 of the 60 seeds):
 #: violating batches (1.5-4% of the iterations of seeds 18, 32 and 37, so "solved" fails), two
@@ -278,8 +280,8 @@ REPORT_PRESET = PPPOConfig()
 #: The previous preset (5 episodes per batch, ``cost_margin`` 30, ``fallback_lr`` 0.001) met the
 #: goal on 6 of seeds 0-19, 6 of 20-39 and 8 of 40-59.
 #:
-#: Tried and not adopted (seeds solved and kept). With 60 or 40 episodes per batch: ``policy_lr``
-#: 0.02 with 40 episodes 8 of seeds 0-19. With 20 episodes per batch, on seeds 0-19 (15 for the
+#: Tried and not adopted (seeds solved and kept). With 40 episodes per batch: ``policy_lr`` 0.02
+#: 8 of seeds 0-19. With 20 episodes per batch, on seeds 0-19 (15 for the
 #: 20-episode base): ``clip_eps`` 0.2 8; ``cost_margin`` 0 7, 20 13; a fixed margin without the SE
 #: term, ``cost_margin`` 25 8, 30 9 (violations of 1-5% while the spread of the episode costs is
 #: large); ``policy_lr`` 0.02 6; ``cost_margin_se`` 1.64 12; ``max_kl`` 0.01 11;

@@ -396,11 +396,19 @@ def test_categorical_act_log_probs_match_torch_for_a_nested_net():
 
 def test_setup_torch_limits_numpy_blas_to_the_requested_threads():
     """Two runs side by side must not each start a BLAS thread per core (OpenBLAS's default):
-    setup_torch limits numpy's BLAS as it limits torch (4.3 s per 100 PPPO iterations of a
-    60-episode batch, two runs at once, against 15.2 s without the limit)."""
+    setup_torch limits numpy's BLAS as it limits torch (100 PPPO iterations of a 60-episode
+    batch, two runs at once on 2 cores: 15.2 s each with 2 BLAS threads, 4.3 s with 1)."""
     import threadpoolctl
-    core.setup_torch(1)
-    blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
-    assert blas, "numpy links no BLAS that threadpoolctl sees"
-    assert all(i["num_threads"] == 1 for i in blas), blas
+    np.ones((4, 4)) @ np.ones((4, 4))
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):      # as if OpenBLAS's default
+        before = [i["num_threads"] for i in threadpoolctl.threadpool_info()
+                  if i["user_api"] == "blas"]
+        assert before, "numpy links no BLAS that threadpoolctl sees"
+        if max(before) < 2:
+            pytest.skip("this BLAS runs a single thread whatever the limit")
+        core.setup_torch(1)
+        after = [i["num_threads"] for i in threadpoolctl.threadpool_info()
+                 if i["user_api"] == "blas"]
+        assert after and all(n == 1 for n in after), after
     assert torch.get_num_threads() == 1
+    core.setup_torch(1)          # leave the process as the other tests expect it
