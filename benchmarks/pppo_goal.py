@@ -23,7 +23,7 @@ Measured (tuned preset, 400 iterations, 60 episodes per batch; solved and kept):
 0-19 (the seeds the preset was chosen on), 18 of the fresh seeds 20-39 and 17 of 40-59; with 20
 episodes per batch (``--set episodes_per_batch=20``) 15, 13 and 10; the previous preset (5
 episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0 fallback_lr=0.001``) 6, 6 and
-8. Median time to first solve 3.3 s on seeds 0-4 (2.2 s with 20 episodes). What fails with 60 episodes:
+8. Median time to first solve 3.3-3.4 s on seeds 0-4 (2.2 s with 20 episodes). What fails with 60 episodes:
 violating batches (1.5-4% of the iterations of 3 of the 60 seeds), two seeds that settle at a
 return of about 106 and a cost of 70-75, just under the projection's target, and one that never
 reaches a return of 175.
