@@ -19,14 +19,14 @@ Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned
 holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig fields of the
 preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
 
-Measured (tuned preset, 400 iterations, 60 episodes per batch; solved and kept): 19 of seeds
-0-19 (the seeds the preset was chosen on), 18 of the fresh seeds 20-39 and 17 of 40-59; with 20
+Measured (tuned preset, 400 iterations, 60 episodes per batch; solved and kept): 19 of seeds 0-19
+(the seeds the preset was chosen on), 18 of the fresh seeds 20-39 and 17 of 40-59; with 20
 episodes per batch (``--set episodes_per_batch=20``) 15, 13 and 10; the previous preset (5
 episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0 fallback_lr=0.001``) 6, 6 and
-8. Median time to first solve 3.3-3.4 s on seeds 0-4 (2.2 s with 20 episodes). What fails with 60 episodes:
-violating batches (1.5-4% of the iterations of 3 of the 60 seeds), two seeds that settle at a
-return of about 106 and a cost of 70-75, just under the projection's target, and one that never
-reaches a return of 175.
+8. Median time to first solve 3.3-3.5 s over three runs on seeds 0-4 (2.2 s with 20 episodes).
+What fails with 60 episodes: violating batches (1.5-4% of the iterations of 3 of the 60 seeds),
+two seeds that settle at a return of about 106 and a cost of 70-75, just under the projection's
+target, and one that never reaches a return of 175.
 """
 import argparse
 import ast

@@ -268,11 +268,11 @@ REPORT_PRESET = PPPOConfig()
 #: Larger batches mainly remove the seeds that settle where the pole falls after about 90-110
 #: steps at a cost just under the projection's target (about 62 with 20 episodes, 70-75 with 60),
 #: with the projection firing every iteration. The seeds we traced pass through that regime
-#: (seed 0 with 20 episodes from iteration 40 to 95, its ||g_C|| 300-470 against 50 after; in
-#: chapter 6's figure all 5 seeds sit at a return near 110 around iterations 40-100), and a
-#: smaller standard error lifts the target and lets the return grow out of it before the
-#: learning rate has decayed.
-#: The median time to a first solve grows with the batch: 3.3 s on seeds 0-4 with 60 episodes,
+#: (seed 0 with 20 episodes from iteration 40 to 95, its ||g_C|| 300-470 against 50 after; with
+#: 60, seeds 1-4 of chapter 6 sit at a return of 106-126 for 40-80 iterations from iteration 30
+#: on, seed 0 only briefly), and a smaller standard error lifts the target and lets the return
+#: grow out of it before the learning rate has decayed.
+#: The median time to a first solve grows with the batch: 3.3-3.5 s on seeds 0-4 with 60 episodes,
 #: 2.2 s with 20 (the goal: under 20 s). What still fails with 60 (6 of the 60 seeds):
 #: violating batches (1.5-4% of the iterations of seeds 18, 32 and 37, so "solved" fails), two
 #: seeds (40, 45) still settled at a return of about 106 and a cost of 70-75, and one (59) that
