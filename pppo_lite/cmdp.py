@@ -674,6 +674,28 @@ def make_vec(env_id: str, num_envs: int, **kwargs) -> ConstrainedVectorEnv:
     return _make_registered_vec(_full_id(env_id), num_envs=num_envs, **kwargs)
 
 
+def _zero_cost(obs, act, next_obs, info):
+    return np.zeros(len(next_obs))
+
+
+def make_vec_any(env_id: str, num_envs: int) -> ConstrainedVectorEnv:
+    """Return :func:`make_vec` for a registered CMDP id, and for any other Gymnasium id with a
+    vector entry point (e.g. ``"CartPole-v1"``) its vector env decorated with a zero cost,
+    C_max = 0 and gamma = 1, so that an unsafe agent's benchmark runs on the plain task."""
+    try:
+        spec_of(env_id)
+    except KeyError:
+        if env_id not in gymnasium.registry:
+            raise KeyError(f"unknown environment id {env_id!r}: neither a pppo_lite CMDP "
+                           f"({', '.join(registered_ids())}) nor a Gymnasium id") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            base = gymnasium.make_vec(env_id, num_envs=num_envs,
+                                      vectorization_mode="vector_entry_point")
+        return ConstrainedVectorEnv(base, _zero_cost, cost_limit=0.0, gamma=1.0)
+    return make_vec(env_id, num_envs)
+
+
 register("CartPoleLeft-v0", "CartPole-v0", cartpole_left_cost, cost_limit=100.0, gamma=1.0,
          horizon=200, doc="cost 1 when the cart position x > 0; the report's benchmark (Sec. 2, 4)")
 register("CartPoleQuadrant-v0", "CartPole-v0", cartpole_quadrant_cost, cost_limit=20.0,

@@ -87,7 +87,8 @@ from pppo_lite import cmdp, fast
 __all__ = [
     "make_generators", "setup_torch", "mlp", "init_linear", "CategoricalPolicy",
     "sample_categorical", "flat_params", "set_flat_params", "flat_grad", "fisher_vector_product",
-    "conjugate_gradient", "episode_metrics", "check_seed", "check_env_id", "check_int",
+    "conjugate_gradient", "fisher_solve", "shrink_step", "flat_vectors", "adam", "entropy",
+    "episode_metrics", "check_seed", "check_env_id", "check_int",
     "check_nonnegative", "check_choice", "check_cost_limit", "check_fields", "iterate", "stop_requested",
     "Batch", "collect_episodes", "StepCollector",
     "discounted_cumsum", "reward_to_go", "gae",
@@ -723,6 +724,85 @@ def conjugate_gradient(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.
         p = r + (rr_new / rr) * p
         rr = rr_new
     return x
+
+
+def fisher_solve(policy: nn.Module, obs: torch.Tensor, dist_k, vec: torch.Tensor,
+                 damping: float = 0.1, iters: int = 10) -> torch.Tensor:
+    """Return (H + damping I)^{-1} ``vec`` by conjugate gradient, H the Fisher matrix of
+    ``policy`` on the states ``obs`` (the Hessian of mean_s KL(pi_k || pi_theta), ``dist_k`` =
+    :func:`policy_dist_params` of pi_k there): the natural-gradient direction of CPO and PCPO."""
+    fvp = fisher_vector_product(lambda: policy_kl(policy, obs, dist_k).mean(),
+                                policy.parameters(), damping)
+    return conjugate_gradient(fvp, vec, iters)
+
+
+MAX_BACKTRACKS = 12
+"""Halvings of a step before a KL bound gives up (0.5^12: the step is then ~2e-4 of its size)."""
+
+
+def shrink_step(module: nn.Module, theta_k: torch.Tensor, theta_new: torch.Tensor,
+                kl_of: Callable[[], float], max_step: float | None = None,
+                max_kl: float | None = None) -> tuple[torch.Tensor, float, float, int]:
+    """Cap ||theta_new - theta_k|| at ``max_step``, then halve the step until ``kl_of()`` (the KL
+    of the module's current parameters from pi_k) is at most ``max_kl``; None switches a bound
+    off. Shrinking towards theta_k never leaves a convex set that holds both ends (a trust region,
+    a half-space theta_k is inside). Writes the result into ``module``; returns (theta, KL,
+    capped: 1.0 if either bound shortened the step, the number of halvings)."""
+    capped = 0.0
+    if max_step is not None:
+        norm = float(torch.linalg.vector_norm(theta_new - theta_k))
+        if norm > max_step:
+            theta_new = theta_k + (max_step / norm) * (theta_new - theta_k)
+            capped = 1.0
+    set_flat_params(module, theta_new)
+    kl, backtracks, step = kl_of(), 0, theta_new - theta_k
+    while max_kl is not None and kl > max_kl and backtracks < MAX_BACKTRACKS:
+        backtracks += 1
+        theta_new = theta_k + 0.5 ** backtracks * step
+        set_flat_params(module, theta_new)
+        kl, capped = kl_of(), 1.0
+    return theta_new, kl, capped, backtracks
+
+
+def flat_vectors(names: str, *vals):
+    """Return ``vals`` as float64 numpy vectors, or, when the first is a tensor, as detached
+    tensors of its dtype; raise ValueError (naming ``names``) unless all are finite, 1-d and of
+    one shape."""
+    if isinstance(vals[0], torch.Tensor):
+        vals = [v.detach() if isinstance(v, torch.Tensor)
+                else torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in vals]
+        vals = [v.to(vals[0].dtype) for v in vals]
+        finite = all(bool(torch.isfinite(v).all()) for v in vals)
+    else:
+        vals = [np.asarray(v.detach().numpy() if isinstance(v, torch.Tensor) else v,
+                           dtype=np.float64) for v in vals]
+        finite = all(bool(np.isfinite(v).all()) for v in vals)
+    shapes = [tuple(v.shape) for v in vals]
+    if len(shapes[0]) != 1:
+        raise ValueError(f"{names.split(',')[0]} must be a flat vector (1-d), got shape {shapes[0]}")
+    if len(set(shapes)) != 1:
+        raise ValueError(f"mismatched shapes of {names}: {shapes}")
+    if not finite:
+        raise ValueError(f"{names} has non-finite entries")
+    return vals
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Return Adam over ``params``, with the fused kernel (one call for every tensor) where this
+    torch build has it on the CPU; the updates are the same to float rounding."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
+
+
+def entropy(dist, continuous: bool) -> torch.Tensor:
+    """Return the mean entropy over states of :func:`policy_dist_params` output ``dist``:
+    log pi(.|s) (B, n_actions) of a categorical head, or (mu, log sigma) of a Gaussian one."""
+    if continuous:
+        return (dist[1] + 0.5 * (1.0 + math.log(2.0 * math.pi))).sum(-1).mean()
+    return -(dist.exp() * dist).sum(-1).mean()
 
 
 # --------------------------------------------------------------------------------------------

@@ -167,13 +167,9 @@ def value_steps(v_rew, v_cost, opt, obs, ret_rew, ret_cost, cfg: LagrangianConfi
 
 
 def train(cfg: LagrangianConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
-    """Return the History of PPO-Lagrangian trained for ``cfg.iterations`` batches.
-
-    Per-iteration keys: the common ones (``iteration``, ``env_steps``, ``episodes``, ``return``,
-    ``cost``, ``disc_return``, ``disc_cost``, ``violation``, ``wall_time``) and the diagnostics
-    ``lagrange_mult`` (lambda used for this iteration's update), ``policy_loss``, ``value_loss``,
-    ``approx_kl``, ``clip_frac`` and ``entropy``.
-    """
+    """Return the History of PPO-Lagrangian (the :mod:`pppo_lite.core` contract). Rows: the common
+    keys, ``lagrange_mult`` (the lambda of this iteration's update), ``policy_loss``,
+    ``value_loss``, ``approx_kl``, ``clip_frac`` and ``entropy``."""
     if not isinstance(cfg, LagrangianConfig):
         raise TypeError(f"train needs a LagrangianConfig, got {type(cfg).__name__}")
     core.setup_torch()
@@ -215,12 +211,9 @@ def train(cfg: LagrangianConfig, env=None, *, progress: bool = False, callback=N
         valid = batch.valid
         adv = penalised_advantage(adv_r[valid], adv_c[valid], lagrange_mult)
 
-        obs_t = torch.as_tensor(batch.obs[valid], dtype=torch.float32)
+        obs_t, logp_old, adv_t, ret_r_t, ret_c_t = (torch.as_tensor(x, dtype=torch.float32) for x in (
+            batch.obs[valid], batch.logp[valid], adv, ret_r[valid], ret_c[valid]))
         act_t = action_tensor(batch.act[valid], policy)      # (B,) indices or (B, act_dim)
-        logp_old = torch.as_tensor(batch.logp[valid], dtype=torch.float32)
-        adv_t = torch.as_tensor(adv, dtype=torch.float32)
-        ret_r_t = torch.as_tensor(ret_r[valid], dtype=torch.float32)
-        ret_c_t = torch.as_tensor(ret_c[valid], dtype=torch.float32)
         policy_loss, entropy, info = policy_steps(policy, opt_pi, obs_t, act_t, logp_old, adv_t,
                                                   cfg, it)
         value_loss = value_steps(v_rew, v_cost, opt_v, obs_t, ret_r_t, ret_c_t, cfg, it)

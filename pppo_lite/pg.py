@@ -282,16 +282,12 @@ def fit_baseline(value_fn: torch.nn.Module, opt, obs: torch.Tensor, weights: tor
 
 
 def train(cfg: PGConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
-    """Train vanilla policy gradient; return the per-iteration History.
+    """Train vanilla policy gradient; return its History (the :mod:`pppo_lite.core` contract).
 
-    ``env`` is a vector env with ``cfg.episodes_per_batch`` sub-envs and a ``Discrete`` or 1-d
-    ``Box`` action space (default: ``pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)``);
-    each iteration runs one episode
-    in each (:func:`pppo_lite.core.collect_episodes`), takes one Adam step on :func:`pg_loss`,
-    then (with ``baseline``) ``value_iters`` regression steps on V_phi. Keys: the common ones
-    (``iteration``, ``env_steps``, ``episodes``, ``return``, ``cost``, ``disc_return``,
-    ``disc_cost``, ``violation``, ``wall_time``) and ``pg_loss``, ``vf_loss`` (NaN without a
-    baseline), ``entropy``.
+    Each iteration runs one episode in each of the ``cfg.episodes_per_batch`` sub-envs
+    (:func:`pppo_lite.core.collect_episodes`), takes one Adam step on :func:`pg_loss`, then (with
+    ``baseline``) ``value_iters`` regression steps on V_phi. Rows: the common keys, ``pg_loss``,
+    ``vf_loss`` (NaN without a baseline) and ``entropy``.
     """
     if not isinstance(cfg, PGConfig):
         raise TypeError(f"cfg must be a PGConfig, got {type(cfg).__name__}")
@@ -321,25 +317,18 @@ def train(cfg: PGConfig, env=None, *, progress: bool = False, callback=None) -> 
         mask = torch.as_tensor(batch.valid, dtype=torch.float32).reshape(T * N)
         w = torch.as_tensor(weight_fn(batch.rew, batch.done, cfg.gamma),
                             dtype=torch.float32).reshape(T * N)
-        if cfg.baseline:
-            with torch.no_grad():
-                adv = w - value_fn(obs).squeeze(-1)                 # Eq. (PG-3): R_hat_t - V(s_t)
-        else:
-            adv = w
+        with torch.no_grad():                                       # Eq. (PG-3): R_hat_t - V(s_t)
+            adv = w - value_fn(obs).squeeze(-1) if cfg.baseline else w
         logp, ent = logp_and_entropy(policy, obs, act)              # log pi: softmax or Eq. (PG-G)
         loss = pg_loss(logp, adv, mask)                              # Eqs. (PG-1)-(PG-3)
         core.check_finite("pg_loss", loss, it)
         pi_opt.zero_grad(set_to_none=True)
         loss.backward()
         pi_opt.step()
-        with torch.no_grad():
-            entropy = (ent.detach() * mask).sum() / mask.sum()
-
+        entropy = (ent.detach() * mask).sum() / mask.sum()
         vf_loss = fit_baseline(value_fn, vf_opt, obs, w, mask, cfg.value_iters, it) \
             if cfg.baseline else math.nan
-
-        env_steps += batch.n_steps
-        episodes += len(batch.ep_return)
+        env_steps, episodes = env_steps + batch.n_steps, episodes + len(batch.ep_return)
         hist.log(iteration=it, env_steps=env_steps, episodes=episodes,
                  **core.episode_metrics(batch, cost_limit), pg_loss=loss.item(), vf_loss=vf_loss,
                  entropy=entropy.item(), wall_time=clock())

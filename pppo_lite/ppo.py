@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -65,7 +64,7 @@ from torch import nn
 from pppo_lite import cmdp, core
 
 __all__ = ["PPOConfig", "ActorCritic", "clip_surrogate", "value_loss",
-           "normalize", "advantages", "update_data", "ppo_update", "make_env", "train"]
+           "normalize", "advantages", "update_data", "ppo_update", "train"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -81,25 +80,12 @@ def clip_surrogate(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor
     For A_t > 0 the objective stops growing once r_t > 1 + clip_eps; for A_t < 0 once
     r_t < 1 - clip_eps. There its gradient is zero: that sample no longer moves the policy.
 
-    Parameters
-    ----------
-    logp : (B,) tensor
-        log pi_theta(a_t|s_t) under the policy being optimised (carries the gradient).
-    logp_old : (B,) tensor
-        log pi_theta_k(a_t|s_t) stored when the data were collected (no gradient).
-    adv : (B,) tensor
-        Advantage estimates A_t.
-    clip_eps : float
-        epsilon > 0, the clipping range (the report uses 0.1).
-    weight : (B,) tensor, optional
-        Per-sample weights (e.g. a 0/1 mask of valid transitions); the mean is weighted.
-
-    Returns
-    -------
-    objective : scalar tensor
-    info : dict with ``ratio`` (B,), ``clip_frac`` (share of samples whose ratio is clipped in the
-        direction that matters, i.e. whose gradient is zero) and ``approx_kl`` (mean of
-        (r - 1) - log r, an unbiased estimate of KL(pi_old || pi_theta)).
+    ``logp`` is log pi_theta(a_t|s_t) (with the gradient), ``logp_old`` the behaviour
+    log-probabilities stored at collection, ``adv`` the advantages, all (B,); ``weight`` (B,)
+    optional per-sample weights (e.g. a 0/1 mask of valid transitions) of a weighted mean.
+    Returns the objective (a scalar tensor) and a dict: ``ratio`` (B,), ``clip_frac`` (the share
+    of samples clipped in the direction that matters, whose gradient is zero) and ``approx_kl``
+    (mean of (r - 1) - log r, an unbiased estimate of KL(pi_old || pi_theta)).
     """
     if clip_eps <= 0:
         raise ValueError(f"clip_eps must be > 0, got {clip_eps}")
@@ -167,7 +153,7 @@ class PPOConfig:
     """Seed of every random stream (weights, env resets, actions, minibatches)."""
     env_id: str = "pppo_lite/CartPoleLeft-v0"
     """Environment id: a pppo_lite CMDP, or any Gymnasium id with a vector entry point (then the
-    cost is 0, see :func:`make_env`). The reward is all PPO looks at; costs are only logged."""
+    cost is 0, see :func:`pppo_lite.cmdp.make_vec_any`). The reward is all PPO looks at; costs are only logged."""
     num_envs: int = 4
     """N, sub-environments stepped side by side (numpy-vectorized); typical 1-32."""
     n_steps: int = 128
@@ -207,35 +193,20 @@ class PPOConfig:
     """Hidden activation: "tanh", "relu", "sigmoid" (the report's) or "identity"."""
 
     def __post_init__(self):
-        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) \
-                or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if not isinstance(self.env_id, str) or not self.env_id:
-            raise ValueError(f"env_id must be a non-empty string, got {self.env_id!r}")
-        for name in ("num_envs", "n_steps", "iterations", "epochs", "minibatch_size"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        core.check_fields(self, counts=("num_envs", "n_steps", "iterations", "epochs",
+                                        "minibatch_size"),
+                          positive=("lr", "clip_eps"), unit=("gae_lambda",),
+                          nonnegative=("vf_coef", "ent_coef"),
+                          optional_positive=("clip_vf", "target_kl", "max_grad_norm"))
+        core.check_gamma("gamma", self.gamma)
         if self.minibatch_size > self.num_envs * self.n_steps:
             raise ValueError(f"minibatch_size {self.minibatch_size} is larger than the batch "
                              f"num_envs * n_steps = {self.num_envs * self.n_steps}")
-        core.check_positive("lr", self.lr)
-        core.check_positive("clip_eps", self.clip_eps)
-        core.check_gamma("gamma", self.gamma)
-        core.check_unit_interval("gae_lambda", self.gae_lambda)
-        for name in ("vf_coef", "ent_coef"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        for name in ("clip_vf", "target_kl", "max_grad_norm"):
-            if getattr(self, name) is not None:
-                core.check_positive(name, getattr(self, name))
         if not isinstance(self.hidden_sizes, tuple) or not all(
                 isinstance(h, (int, np.integer)) and h >= 1 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be a tuple of positive integers, got {self.hidden_sizes!r}")
-        if self.activation not in ("tanh", "relu", "sigmoid", "identity"):
-            raise ValueError(f"activation must be tanh, relu, sigmoid or identity, "
-                             f"got {self.activation!r}")
+            raise ValueError(f"hidden_sizes must be a tuple of positive integers, got "
+                             f"{self.hidden_sizes!r}")
+        core.check_choice("activation", self.activation, ("tanh", "relu", "sigmoid", "identity"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -359,32 +330,6 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, data: dict,
 # --------------------------------------------------------------------------------------------
 # Environments and training
 # --------------------------------------------------------------------------------------------
-def _zero_cost(obs, act, next_obs, info):
-    return np.zeros(len(next_obs))
-
-
-def make_env(env_id: str, num_envs: int):
-    """Return a numpy-vectorized :class:`~pppo_lite.cmdp.ConstrainedVectorEnv` for ``env_id``.
-
-    A pppo_lite CMDP id (e.g. ``"pppo_lite/CartPoleLeft-v0"``) comes from
-    :func:`pppo_lite.make_vec`; any other Gymnasium id with a vector entry point (e.g.
-    ``"CartPole-v1"``) is decorated with a zero cost, C_max = 0 and gamma = 1, so the unsafe
-    benchmarks run on the plain task.
-    """
-    try:
-        cmdp.spec_of(env_id)
-    except KeyError:
-        if env_id not in gymnasium.registry:
-            raise KeyError(f"unknown environment id {env_id!r}: neither a pppo_lite CMDP "
-                           f"({', '.join(cmdp.registered_ids())}) nor a Gymnasium id") from None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            base = gymnasium.make_vec(env_id, num_envs=num_envs,
-                                      vectorization_mode="vector_entry_point")
-        return cmdp.ConstrainedVectorEnv(base, _zero_cost, cost_limit=0.0, gamma=1.0)
-    return cmdp.make_vec(env_id, num_envs)
-
-
 def update_data(agent: ActorCritic, batch: core.Batch, cfg: PPOConfig) -> dict:
     """Return the tensors :func:`ppo_update` reads: the batch's valid transitions with their
     GAE advantages, value targets and old values (:func:`advantages`)."""
@@ -403,23 +348,10 @@ def train(cfg: PPOConfig, env=None, *, progress: bool = False,
           ) -> core.History:
     """Train PPO-clip; return the per-iteration History (the agent as ``hist.agent``).
 
-    Parameters
-    ----------
-    cfg : PPOConfig
-    env : ConstrainedVectorEnv, optional
-        A vector env with ``cfg.num_envs`` sub-envs and a ``Discrete`` (categorical policy) or
-        1-d ``Box`` (Gaussian policy, actions sent unclipped: the env clips) action space; None
-        builds ``make_env(cfg.env_id, cfg.num_envs)``.
-    progress : bool
-        Show a tqdm progress bar.
-    callback : callable, optional
-        ``callback(history, batch)`` after each iteration's row is logged; returning False stops
-        training (the benchmark stops once CartPole is solved).
-
-    History keys: the common ones (``iteration``, ``env_steps``, ``episodes``, ``return``,
-    ``cost``, ``disc_return``, ``disc_cost``, ``violation``, ``wall_time``) and the diagnostics
-    of :func:`ppo_update` (``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl``,
-    ``clip_frac``, ``ratio_dev``, ``n_updates``, ``kl_stop``).
+    The :mod:`pppo_lite.core` ``train`` contract; ``env`` (None: built from ``cfg.env_id``) has
+    ``cfg.num_envs`` sub-envs and a ``Discrete`` (categorical policy) or 1-d ``Box`` (Gaussian
+    policy, actions sent unclipped: the env clips) action space. Rows: the common keys and
+    :func:`ppo_update`'s diagnostics.
     """
     if not isinstance(cfg, PPOConfig):
         raise TypeError(f"cfg must be a PPOConfig, got {type(cfg).__name__}")
@@ -427,7 +359,7 @@ def train(cfg: PPOConfig, env=None, *, progress: bool = False,
     watch = core.Stopwatch()
     rng, gen = core.make_generators(cfg.seed)
     if env is None:
-        env = make_env(cfg.env_id, cfg.num_envs)
+        env = cmdp.make_vec_any(cfg.env_id, cfg.num_envs)
     core.check_vector_env(env, "PPO")
     if env.num_envs != cfg.num_envs:
         raise ValueError(f"env has {env.num_envs} sub-envs but cfg.num_envs = {cfg.num_envs}")

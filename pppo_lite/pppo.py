@@ -48,8 +48,7 @@ import torch
 from torch import nn
 
 from pppo_lite import cmdp, core
-from pppo_lite.core import (conjugate_gradient, fisher_vector_product, flat_grad, flat_params,
-                            set_flat_params)
+from pppo_lite.core import flat_grad, flat_params
 from pppo_lite.fast import pppo as fast_ops
 from pppo_lite.ppo import clip_surrogate
 
@@ -57,68 +56,68 @@ __all__ = ["PPPOConfig", "REPORT_PRESET", "TUNED_EXTENSIONS", "TUNED_PRESET", "P
            "predicted_cost", "project_half_space", "project_half_space_metric",
            "projection_target", "cost_surrogate", "BatchTensors", "prepare_batch",
            "episode_advantages", "policy_at", "cost_grad", "ppo_clip_steps", "kl_direction",
-           "step_kl", "fit_critics", "shrink_to_trust_region", "pppo_update", "make_agent",
+           "step_kl", "fit_critics", "pppo_update", "make_agent",
            "train"]
 
 
 @dataclass(frozen=True)
 class PPPOConfig:
-    """Hyperparameters of PPPO. Defaults are the report's (Section 4) where it gives them."""
+    """Hyperparameters of PPPO (names: the glossary in :mod:`pppo_lite.core`). Defaults are the
+    report's (Section 4) where it gives them."""
 
     env_id: str = "pppo_lite/CartPoleLeft-v0"
-    """Registered CMDP id (built with ``pppo_lite.make_vec(env_id, episodes_per_batch)``)."""
+    """Registered CMDP id, built with ``pppo_lite.make_vec(env_id, episodes_per_batch)``."""
     seed: int = 0
-    """Seed of the initial weights, the environment resets and the action sampling."""
     iterations: int = 300
-    """Iterations (batches) of Algorithm 1's outer loop. Typical 100-1000."""
+    """Iterations k of Algorithm 1's outer loop; typical 100-1000."""
     episodes_per_batch: int = 5
-    """N: whole episodes collected per iteration, side by side (the report: 5)."""
+    """N, whole episodes collected per iteration, side by side (the report: 5)."""
     hidden_sizes: tuple = (10, 10)
     """Widths of the shared layer and of each head's hidden layer (the report: 10 and 10)."""
     clip_eps: float = 0.1
-    """epsilon: PPO's clipping range (the report: 0.1). Typical 0.1-0.3."""
+    """epsilon, PPO's clipping range (the report: 0.1); typical 0.1-0.3."""
     policy_lr: float = 1e-3
-    """gamma_p: Adam learning rate of the PPO-clip steps (the report: 0.001). Typical 1e-4-1e-2."""
+    """gamma_p, Adam learning rate of the PPO-clip steps (the report: 0.001); typical 1e-4-1e-2."""
     policy_iters: int = 5
-    """k: full-batch Adam steps on the PPO-clip surrogate per iteration (the report: 5)."""
+    """k, full-batch Adam steps on the PPO-clip surrogate per iteration (the report: 5)."""
     value_lr: float = 0.1
-    """gamma_v: gradient-descent learning rate of the value fit (the report: 0.1)."""
+    """gamma_v, gradient-descent learning rate of the value fit (the report: 0.1)."""
     value_iters: int = 5
     """Gradient-descent steps of the value fit per iteration (the report reuses k)."""
     fallback_lr: float = 1e-3
     """gamma_s = eta of Eq. (P3), the step along -g_C when J[C] > C_max (the report: 0.001)."""
     gae_lambda: float = 0.95
-    """GAE lambda of the reward advantages (the report does not give it). Typical 0.9-1."""
+    """GAE lambda of the reward advantages (the report does not give it); typical 0.9-1."""
     cost_gae_lambda: float = 0.95
-    """GAE lambda of the cost advantages A^C; lambda = 1 makes g_C unbiased."""
+    """GAE lambda of the cost advantages A^C; 1 makes g_C unbiased."""
     cost_adv: str = "gae"
-    """How A^C of Eq. (P4) is formed: "gae" (cost critic and GAE) or "rtg" (cost-to-go)."""
+    """A^C of Eq. (P4): "gae" (a cost critic and GAE) or "rtg" (the cost-to-go)."""
     normalize_adv: bool = True
-    """Standardise the reward advantages (never the cost ones: g_C stays on the scale of J[C])."""
+    """Standardise the reward advantages (never the cost ones: g_C keeps the scale of J[C])."""
     cost_limit: float | None = None
     """C_max; None takes the environment's (100 on CartPoleLeft-v0)."""
 
-    # ---- Extensions, not in Algorithm 1 (off in REPORT_PRESET) -------------------------------
+    # ---- Extensions, not in Algorithm 1 (all off in REPORT_PRESET) ---------------------------
     projection: str = "l2"
     """"l2" (Eq. P2, the report), "kl" (the Fisher metric of PCPO) or "none" (PPO + fallback)."""
     cost_margin: float = 0.0
-    """Share of C_max held back: the projection's target is (1 - cost_margin) C_max. In [0, 1)."""
+    """Share of C_max held back: the projection's target is (1 - cost_margin) C_max; in [0, 1)."""
     cost_margin_se: float = 0.0
-    """z: also lower the target by z standard errors of the J[C] estimate, so that a batch of
-    the projected policy stays under C_max with probability about Phi(z). Typical 0-3."""
+    """z: the target is also lowered by z standard errors of the J[C] estimate, so that a batch
+    of the projected policy stays under C_max with probability about Phi(z); typical 0-3."""
     cost_se_window: int = 1
-    """W: that standard error pools the episode-cost variances of the last W batches. 1-20."""
+    """W: that standard error pools the episode-cost variances of the last W batches; 1-20."""
     cost_recovery: float = 1.0
-    """rho: a safe batch above the target is asked to close only rho of the gap. In [0, 1]."""
+    """rho: a safe batch above the target is asked to close only rho of the gap; in [0, 1]."""
     cost_deadband: float = 0.0
     """b: the part of that gap (units of J[C]) never asked for (0: the plain target)."""
     max_kl: float | None = None
-    """delta: shrink the whole step towards theta_k until mean KL(pi_k || pi_{k+1}) <= delta,
-    since the linear model of Eq. (P1) holds only near pi_k. None: off. Typical 0.005-0.05."""
+    """delta: shrink the step towards theta_k until mean KL(pi_k || pi_k+1) <= delta, since the
+    linear model of Eq. (P1) holds only near pi_k (None: off); typical 0.005-0.05."""
     max_step: float | None = None
-    """Cap on ||theta_{k+1} - theta_k|| (None: off). Typical 0.2-1."""
+    """Cap on ||theta_k+1 - theta_k|| (None: off); typical 0.2-1."""
     ent_coef: float = 0.0
-    """c_2: entropy bonus of the PPO-clip steps (Schulman et al. 2017, Eq. 9). Typical 0-0.01."""
+    """c_2, entropy bonus of the PPO-clip steps (Schulman et al. 2017, Eq. 9); typical 0-0.01."""
     anneal_lr: bool = False
     """Decay gamma_p linearly to 0 over the iterations, so that late steps are small."""
 
@@ -130,8 +129,7 @@ class PPPOConfig:
     cg_iters: int = 10
     """Conjugate-gradient iterations for H^{-1} g_C in the KL projection."""
     fast: bool = True
-    """Take :mod:`pppo_lite.fast.pppo`'s numpy drop-ins where they apply (same results to float
-    rounding; the readable reference otherwise)."""
+    """Take :mod:`pppo_lite.fast.pppo`'s drop-ins where they apply (same results to rounding)."""
 
     def __post_init__(self):
         core.check_fields(self, counts=("iterations", "episodes_per_batch", "policy_iters",
@@ -174,31 +172,11 @@ TUNED_PRESET = dataclasses.replace(REPORT_PRESET, iterations=400, episodes_per_b
 # --------------------------------------------------------------------------------------------
 # The projection, Eqs. (P1)-(P2): pure functions
 # --------------------------------------------------------------------------------------------
-def _vectors(*vals):
-    """Return the inputs as float64 numpy vectors, or as tensors of the first one's dtype."""
-    if isinstance(vals[0], torch.Tensor):
-        vals = [torch.as_tensor(np.asarray(v, dtype=np.float64)) if not isinstance(v, torch.Tensor)
-                else v.detach() for v in vals]
-        vals = [v.to(vals[0].dtype) for v in vals]
-        finite = all(bool(torch.isfinite(v).all()) for v in vals)
-    else:
-        vals = [np.asarray(v.detach().numpy() if isinstance(v, torch.Tensor) else v,
-                           dtype=np.float64) for v in vals]
-        finite = all(bool(np.isfinite(v).all()) for v in vals)
-    shapes = [tuple(v.shape) for v in vals]
-    if len(shapes[0]) != 1:
-        raise ValueError(f"theta must be a flat vector (1-d), got shape {shapes[0]}")
-    if len(set(shapes)) != 1:
-        raise ValueError(f"mismatched shapes of theta, theta_k, cost_grad (, direction): {shapes}")
-    if not finite:
-        raise ValueError("theta, theta_k, cost_grad or direction has non-finite entries")
-    return vals
-
-
 def predicted_cost(theta, theta_k, cost_grad, cost_return) -> float:
     """Return J[C] + (theta - theta_k)^T g_C, the left-hand side of Eq. (P1) (the report's
     first-order Taylor expansion of J[C] around theta_k)."""
-    theta, theta_k, cost_grad = _vectors(theta, theta_k, cost_grad)
+    theta, theta_k, cost_grad = core.flat_vectors("theta, theta_k, cost_grad", theta, theta_k,
+                                                  cost_grad)
     return float(cost_return) + float((theta - theta_k) @ cost_grad)
 
 
@@ -219,7 +197,8 @@ def project_half_space_metric(theta, theta_k, cost_grad, cost_return, cost_limit
             raise ValueError(f"{name} must be a finite number, got {v!r}")
     if cost_limit < 0:
         raise ValueError(f"cost_limit (C_max) must be >= 0, got {cost_limit!r}")
-    theta, theta_k, cost_grad, direction = _vectors(theta, theta_k, cost_grad, direction)
+    theta, theta_k, cost_grad, direction = core.flat_vectors(
+        "theta, theta_k, cost_grad, direction", theta, theta_k, cost_grad, direction)
     excess = float((theta - theta_k) @ cost_grad) + float(cost_return) - float(cost_limit)
     if excess <= 0:                                                 # inside: Eq. (P1) holds
         return theta.clone() if isinstance(theta, torch.Tensor) else theta.copy()
@@ -319,13 +298,6 @@ class PPPOAgent(nn.Module):
             return self.policy.log_prob(obs, act), dist
         logp_all = self.policy.log_probs(obs)
         return logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1), logp_all
-
-
-def entropy(dist, continuous: bool) -> torch.Tensor:
-    """Return the mean entropy of the distributions ``dist`` (from ``log_prob_and_dist``)."""
-    if continuous:
-        return (dist[1] + 0.5 * (1.0 + math.log(2.0 * math.pi))).sum(-1).mean()
-    return -(dist.exp() * dist).sum(-1).mean()
 
 
 def make_agent(env, cfg: PPPOConfig, generator: torch.Generator) -> PPPOAgent:
@@ -431,7 +403,7 @@ def ppo_clip_steps(agent: PPPOAgent, policy_opt, data: BatchTensors, cfg: PPPOCo
         obj, clip_info = clip_surrogate(logp, data.logp_old, data.adv, cfg.clip_eps)
         loss = -obj
         if cfg.ent_coef > 0:
-            loss = loss - cfg.ent_coef * entropy(dist, agent.continuous)
+            loss = loss - cfg.ent_coef * core.entropy(dist, agent.continuous)
         core.check_finite("PPO-clip loss", loss, iteration)
         policy_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -441,13 +413,9 @@ def ppo_clip_steps(agent: PPPOAgent, policy_opt, data: BatchTensors, cfg: PPPOCo
 
 def kl_direction(agent: PPPOAgent, data: BatchTensors, cost_grad: torch.Tensor, dist_k,
                  damping: float = 0.1, iters: int = 10) -> torch.Tensor:
-    """Return H^{-1} g_C by conjugate gradient, H (+ damping I) the Fisher matrix of pi at theta_k
-    = the Hessian of mean_s KL(pi_k || pi_theta): the direction of PCPO's KL projection (Yang et
-    al. 2020, Eq. 6). ``dist_k`` is :func:`policy_at` at theta_k."""
-    def kl_fn():
-        return core.policy_kl(agent.policy, data.obs, dist_k).mean()
-    fvp = fisher_vector_product(kl_fn, agent.policy_parameters(), damping)
-    return conjugate_gradient(fvp, cost_grad, iters)
+    """Return H^{-1} g_C, H (+ damping I) the Fisher matrix of pi at theta_k (``dist_k``, from
+    :func:`policy_at`): the direction of PCPO's KL projection (Yang et al. 2020, Eq. 6)."""
+    return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
 
 
 def step_kl(agent: PPPOAgent, data: BatchTensors, dist_k) -> float:
@@ -473,30 +441,6 @@ def fit_critics(agent: PPPOAgent, value_opt, data: BatchTensors, cfg: PPPOConfig
     return float(loss.detach())
 
 
-_MAX_BACKTRACKS = 12
-
-
-def shrink_to_trust_region(agent, theta_k, theta_new, kl_of, cfg: PPPOConfig):
-    """Extensions: cap ||theta_new - theta_k|| at ``max_step``, then halve the step until
-    ``kl_of()`` <= ``max_kl``. Shrinking towards theta_k keeps a step inside the half-space when
-    theta_k is inside (it is convex). Sets the agent's theta; returns (theta, KL, capped,
-    backtracks)."""
-    capped = 0.0
-    if cfg.max_step is not None:
-        norm = float(torch.linalg.vector_norm(theta_new - theta_k))
-        if norm > cfg.max_step:
-            theta_new = theta_k + (cfg.max_step / norm) * (theta_new - theta_k)
-            capped = 1.0
-    set_flat_params(agent.policy, theta_new)
-    kl, backtracks, step = kl_of(), 0, theta_new - theta_k
-    while cfg.max_kl is not None and kl > cfg.max_kl and backtracks < _MAX_BACKTRACKS:
-        backtracks += 1
-        theta_new = theta_k + 0.5 ** backtracks * step
-        set_flat_params(agent.policy, theta_new)
-        kl, capped = kl_of(), 1.0
-    return theta_new, kl, capped, backtracks
-
-
 def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cost_limit: float,
                 cfg: PPPOConfig, iteration: int = 0, cost_se: float | None = None) -> dict:
     """Steps 2-5 of Algorithm 1 on one prepared batch; return the diagnostics History logs.
@@ -512,7 +456,7 @@ def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cos
     target = projection_target(J_c, data.cost_return_se if cost_se is None else cost_se,
                                cost_limit, cfg)
     info = dict(safe=float(safe), target=target, projected=0.0, proj_length=0.0, fallback=0.0,
-                entropy=float(entropy(dist_k, agent.continuous)), clip_frac=math.nan,
+                entropy=float(core.entropy(dist_k, agent.continuous)), clip_frac=math.nan,
                 approx_kl=math.nan, surrogate=math.nan)
     if safe:                                                          # PPO-clip, then project
         direction = g_c if cfg.projection != "kl" else kl_direction(
@@ -535,8 +479,9 @@ def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cos
         theta_new = theta_k - cfg.fallback_lr * g_c
         info.update(fallback=1.0)
     core.check_finite("policy parameters", theta_new, iteration)
-    theta_new, kl, capped, backtracks = shrink_to_trust_region(
-        agent, theta_k, theta_new, lambda: ops.step_kl(agent, data, dist_k), cfg)
+    theta_new, kl, capped, backtracks = core.shrink_step(              # extensions
+        agent.policy, theta_k, theta_new, lambda: ops.step_kl(agent, data, dist_k),
+        cfg.max_step, cfg.max_kl)
     value_loss = (ops.fit_critics(agent, value_opt, data, cfg, iteration)  # fit V and V_C
                   if value_opt is not None else math.nan)
     step = theta_new - theta_k
@@ -577,10 +522,7 @@ def train(cfg: PPPOConfig, env=None, *, progress: bool = False, callback=None) -
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
     cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
     agent = make_agent(env, cfg, gen)
-    try:   # the fused kernel: one call for every tensor, where this torch has it on the CPU
-        policy_opt = torch.optim.Adam(agent.policy_parameters(), lr=cfg.policy_lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        policy_opt = torch.optim.Adam(agent.policy_parameters(), lr=cfg.policy_lr)
+    policy_opt = core.adam(agent.policy_parameters(), cfg.policy_lr)
     value_opt = torch.optim.SGD(agent.value_parameters(), lr=cfg.value_lr)
     hist = core.History(meta={"algo": "pppo", "config": dataclasses.asdict(cfg),
                               "env_id": cfg.env_id, "cost_limit": cost_limit, "gamma": gamma})

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pppo_lite import core, ppo
+from pppo_lite import cmdp, core, ppo
 from pppo_lite.ppo import PPOConfig, clip_surrogate, value_loss
 
 SMALL = dict(num_envs=4, n_steps=32, minibatch_size=64, iterations=3)
@@ -74,7 +74,7 @@ def test_value_loss_plain_and_clipped_by_hand():
 def one_batch(cfg):
     """Build agent, optimiser and one batch of CartPole data as train() does."""
     rng, gen = core.make_generators(cfg.seed)
-    env = ppo.make_env(cfg.env_id, cfg.num_envs)
+    env = cmdp.make_vec_any(cfg.env_id, cfg.num_envs)
     agent = ppo.ActorCritic(4, 2, cfg.hidden_sizes, cfg.activation, gen)
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr)
     batch = core.StepCollector(env, rng).collect(lambda o: agent.policy.act(o, rng), cfg.n_steps)
@@ -107,7 +107,7 @@ def test_advantages_match_gae_on_values_computed_one_step_at_a_time():
     cfg = PPOConfig(**SMALL)
     rng, gen = core.make_generators(0)
     agent = ppo.ActorCritic(4, 2, cfg.hidden_sizes, cfg.activation, gen)
-    env = ppo.make_env(cfg.env_id, cfg.num_envs)
+    env = cmdp.make_vec_any(cfg.env_id, cfg.num_envs)
     batch = core.StepCollector(env, rng).collect(lambda o: agent.policy.act(o, rng), 60)
     assert batch.terminated.any()                    # the batch crosses episode ends
     adv, ret, val = ppo.advantages(agent, batch, 0.97, 0.9)
@@ -159,9 +159,9 @@ def test_config_rejects_bad_values(field, value, match):
 
 def test_train_rejects_mismatched_env_and_unknown_id():
     with pytest.raises(ValueError, match="sub-envs"):
-        ppo.train(PPOConfig(**SMALL), env=ppo.make_env("CartPole-v1", 2))
+        ppo.train(PPOConfig(**SMALL), env=cmdp.make_vec_any("CartPole-v1", 2))
     with pytest.raises(KeyError, match="unknown environment"):
-        ppo.make_env("NoSuchEnv-v9", 2)
+        cmdp.make_vec_any("NoSuchEnv-v9", 2)
     with pytest.raises(TypeError):
         ppo.train(dict(SMALL))
 
@@ -183,7 +183,7 @@ class NaNRewardAfter(gymnasium.vector.VectorWrapper):
 
 def test_nan_in_a_loss_raises_naming_quantity_and_iteration():
     cfg = PPOConfig(**SMALL)
-    env = NaNRewardAfter(ppo.make_env(cfg.env_id, cfg.num_envs), after=2 * cfg.n_steps)
+    env = NaNRewardAfter(cmdp.make_vec_any(cfg.env_id, cfg.num_envs), after=2 * cfg.n_steps)
     with pytest.raises(FloatingPointError, match=r"policy_loss is not finite .* at iteration 2"):
         ppo.train(cfg, env=env)
 
@@ -210,7 +210,7 @@ def test_gaussian_actor_stores_the_normal_density_of_the_actions_it_sends():
     from continuous_helpers import ActionRecorder
     cfg = PPOConfig(**SMALL, env_id="pppo_lite/PointCircle-v0")
     rng, gen = core.make_generators(0)
-    env = ActionRecorder(ppo.make_env(cfg.env_id, cfg.num_envs))
+    env = ActionRecorder(cmdp.make_vec_any(cfg.env_id, cfg.num_envs))
     agent = ppo.ActorCritic(6, env.single_action_space, cfg.hidden_sizes, cfg.activation, gen)
     assert isinstance(agent.policy, core.GaussianPolicy) and not agent.discrete
     with torch.no_grad():
@@ -236,7 +236,7 @@ def test_gaussian_actor_stores_the_normal_density_of_the_actions_it_sends():
 def test_ppo_trains_on_point_circle_deterministically_with_box_actions():
     from continuous_helpers import ActionRecorder
     cfg = PPOConfig(**SMALL, env_id="pppo_lite/PointCircle-v0", seed=2)
-    env = ActionRecorder(ppo.make_env(cfg.env_id, cfg.num_envs))
+    env = ActionRecorder(cmdp.make_vec_any(cfg.env_id, cfg.num_envs))
     h = ppo.train(cfg, env=env)
     assert len(env.actions) == cfg.iterations * cfg.n_steps
     assert all(a.shape == (4, 2) and a.dtype == np.float32 for a in env.actions)
