@@ -770,6 +770,7 @@ def run_all(specs: Sequence[RunSpec], out_dir: str | os.PathLike, backend: str =
     """
     if backend not in ("process", "serial", "ray"):
         raise ExperimentError(f"unknown backend {backend!r}; choose process, serial or ray")
+    _check_not_spawning()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ExperimentError(f"workers must be a positive integer, got {workers!r}")
     out_dir = Path(out_dir)
@@ -779,6 +780,18 @@ def run_all(specs: Sequence[RunSpec], out_dir: str | os.PathLike, backend: str =
     with _results_folder(out_dir, wait_for_folder), _sigterm_interrupts():
         return _run_locked(specs, out_dir, backend, workers, progress, criteria, ray_address,
                            desc)
+
+
+def _check_not_spawning() -> None:
+    """Raise ExperimentError when called while a spawned worker process imports its parent's
+    script: that script calls ``run_all`` at top level, so every worker would start a sweep of
+    its own and wait forever for the folder its parent has locked."""
+    import multiprocessing
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise ExperimentError(
+            "run_all was called while a worker process was starting: the script that calls it "
+            "runs again in every worker. Put the script's code under "
+            "`if __name__ == \"__main__\":` (or use backend=\"serial\").")
 
 
 def _run_locked(specs, out_dir: Path, backend, workers, progress, criteria, ray_address, desc):

@@ -349,3 +349,20 @@ def test_solved_summary_on_a_handmade_history():
     for _ in range(30):
         h.log(**{"return": 9}, disc_cost=0, wall_time=11, env_steps=1)
     assert not ex.solved_summary(h)["tail_solved"]                        # ...fails the tail
+
+
+def test_a_script_without_a_main_guard_fails_with_advice_instead_of_hanging(tmp_path):
+    # Spawned workers import the parent's script again; one that calls run_all at top level
+    # used to make every worker wait forever on the folder its parent holds. Without the check
+    # this times out (the workers block) instead of exiting with the advice.
+    script = tmp_path / "noguard.py"
+    script.write_text(
+        "import sys\nfrom pppo_lite import experiment\n"
+        "specs = experiment.figure3_specs(('random',), range(2), 2)\n"
+        "experiment.run_all(specs, sys.argv[1], backend='process', workers=2)\n")
+    root = str(Path(ex.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "out")], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert 'if __name__ == "__main__":' in proc.stderr
