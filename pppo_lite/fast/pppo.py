@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 
 import numpy as np
 import torch
@@ -53,15 +54,25 @@ def _log_softmax(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 _MEMO: dict = {}
+_PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _policy_params(agent) -> list:
+    """``agent.policy_parameters()``, listed once per agent (walking the modules on every call
+    costs more than the forward pass of the report's small network)."""
+    params = _PARAMS.get(agent)
+    if params is None:
+        params = _PARAMS[agent] = agent.policy_parameters()
+    return params
 
 
 def _forward(agent, data) -> tuple:
     """Return (obs, rows, act, log pi(a|s), pi(.|s), log pi(.|s), backward cache) at the current
     theta. One pass at theta_k serves g_C, pi_k and the first PPO step: it is remembered for this
     agent, batch and theta (compared by value: a fused Adam step does not bump ``_version``)."""
-    theta = torch.cat([p.detach().reshape(-1) for p in agent.policy_parameters()])
+    params = _policy_params(agent)
     if _MEMO.get("agent") is agent and _MEMO.get("data") is data \
-            and torch.equal(_MEMO["theta"], theta):
+            and all(torch.equal(a, p) for a, p in zip(_MEMO["theta"], params)):
         return _MEMO["value"]
     obs = data.obs.numpy()
     act = data.act.numpy().astype(np.int64)
@@ -69,7 +80,7 @@ def _forward(agent, data) -> tuple:
     logits, cache = numpy_forward_cached(agent.policy.logits_net, obs)
     logp_all, probs = _log_softmax(logits)
     value = (obs, rows, act, logp_all[rows, act], probs, logp_all, cache)
-    _MEMO.update(agent=agent, data=data, theta=theta, value=value)
+    _MEMO.update(agent=agent, data=data, theta=[p.detach().clone() for p in params], value=value)
     return value
 
 
@@ -133,7 +144,7 @@ def ppo_clip_steps(agent, policy_opt, data, cfg, iteration: int) -> tuple[float,
         core.check_finite("PPO-clip loss", -obj, iteration)
         grads = _logp_backward(fwd, -g_logp)
         policy_opt.zero_grad(set_to_none=True)
-        for p, g in zip(agent.policy_parameters(), grads):
+        for p, g in zip(_policy_params(agent), grads):
             p.grad = torch.from_numpy(g)
         policy_opt.step()
     return obj, clip_info
