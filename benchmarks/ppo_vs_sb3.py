@@ -1,14 +1,17 @@
 """Benchmark: our PPO against Stable-Baselines3's PPO on CartPole-v1 (issue 3, item 4).
 
 Both agents train on CartPole-v1 with the same seeds, alternating in one process (the order
-flips from seed to seed so drift in the machine's speed hits both alike). A run is *solved* once
-the mean undiscounted return of the last 20 finished episodes reaches 195; the benchmark prints,
-for each agent, the wall time and the environment steps until then, their medians over the
-seeds, and the ratios ours / SB3.
+flips from seed to seed so drift in the machine's speed hits all alike). Two criteria: *strict*,
+CartPole-v1's own (the mean undiscounted return of the last 100 finished episodes reaches 475),
+and *lenient* (the last 20 reach 195). For each agent it prints the wall time and environment
+steps until solved, their medians over the seeds, and the ratios of ours to the best SB3
+(the smaller median of SB3 with its defaults and SB3 with rl-baselines3-zoo's tuned settings).
+Goals: strict, <= 0.25 x the best SB3's wall time and <= 0.8 x its env steps; lenient, <= 1/3
+and <= 1. The default seeds, 100-104, were never used to choose our settings.
 
-* SB3: ``PPO("MlpPolicy", "CartPole-v1", seed=seed, device="cpu")``, default hyperparameters
-  (one env, 2048-step rollouts, 10 epochs of minibatches of 64, Adam 3e-4). Its solve check runs
-  after *every* env step (a callback on ``ep_info_buffer``), so its step count is exact.
+* SB3 (:func:`run_sb3`): its defaults, and rl-baselines3-zoo's CartPole-v1 hyperparameters. Its
+  solve check runs after *every* env step (a callback on ``ep_info_buffer``, which holds the
+  last 100 episodes), so its step count is exact.
 * Ours: :func:`pppo_lite.ppo.train` with ``PPOConfig(env_id="CartPole-v1")`` (its defaults)
   on the numpy-vectorized CartPole-v1 decorated with a zero cost. The check runs once per
   iteration (every 4 x 128 steps), which can only overstate our steps and time.
@@ -18,7 +21,8 @@ seeds, and the ratios ours / SB3.
   imports ``torch._dynamo`` on first use, ~2 s, which would otherwise land on whoever runs
   first).
 
-Run: ``flock /tmp/pppo_heavy.lock python benchmarks/ppo_vs_sb3.py --seeds 5``
+Run: ``flock /tmp/pppo_heavy.lock python benchmarks/ppo_vs_sb3.py`` (``--seeds 0 1 2``,
+``--criterion strict``, ``--sb3 zoo`` to choose)
 (requires ``pip install -r benchmarks/requirements.txt``).
 """
 from __future__ import annotations
@@ -32,90 +36,136 @@ import numpy as np
 
 from pppo_lite import core, ppo
 
-SOLVED_AT = 195.0
-WINDOW = 20
+CRITERIA = {
+    # name: (window of finished episodes, mean return it must reach)
+    "lenient": (20, 195.0),       # the older CartPole-v0-style check
+    "strict": (100, 475.0),       # CartPole-v1's own threshold
+}
+GOALS = {"lenient": (1 / 3, 1.0), "strict": (0.25, 0.8)}  # (wall ratio, env-step ratio) vs best SB3
+ZOO_TOTAL_STEPS = 100_000         # rl-baselines3-zoo's n_timesteps, which its linear schedules span
 
 
-def run_ours(seed: int, max_steps: int) -> tuple[float, float]:
+def solved(returns, criterion: str) -> bool:
+    window, target = CRITERIA[criterion]
+    return len(returns) >= window and float(np.mean(list(returns)[-window:])) >= target
+
+
+def run_ours(seed: int, max_steps: int, criterion: str) -> tuple[float, float]:
     """Return (wall seconds, env steps) until solved for our PPO; (inf, inf) if not solved."""
     base = ppo.PPOConfig(env_id="CartPole-v1", seed=seed)
     cfg = dataclasses.replace(base, iterations=-(-max_steps // (base.num_envs * base.n_steps)))
-    last: collections.deque = collections.deque(maxlen=WINDOW)
+    last: collections.deque = collections.deque(maxlen=CRITERIA[criterion][0])
 
     def keep_going(hist, batch) -> bool:
         last.extend(batch.ep_return.tolist())
-        return not (len(last) == WINDOW and float(np.mean(last)) >= SOLVED_AT)
+        return not solved(last, criterion)
 
     t0 = time.perf_counter()
     hist = ppo.train(cfg, callback=keep_going)
     wall = time.perf_counter() - t0
-    if not (len(last) == WINDOW and np.mean(last) >= SOLVED_AT):
+    if not solved(last, criterion):
         return float("inf"), float("inf")
     return wall, float(hist.last("env_steps"))
 
 
-def run_sb3(seed: int, max_steps: int) -> tuple[float, float]:
-    """Return (wall seconds, env steps) until solved for SB3's PPO; (inf, inf) if not solved."""
+def _linear(start: float):
+    return lambda progress_remaining: progress_remaining * start
+
+
+def run_sb3(seed: int, max_steps: int, criterion: str, variant: str = "defaults"
+            ) -> tuple[float, float]:
+    """Return (wall seconds, env steps) until solved for SB3's PPO; (inf, inf) if not solved.
+
+    ``variant`` "defaults": ``PPO("MlpPolicy", "CartPole-v1")`` as shipped (one env, 2048-step
+    rollouts, 10 epochs of minibatches of 64, Adam 3e-4). "zoo": rl-baselines3-zoo's tuned
+    CartPole-v1 hyperparameters (8 envs, n_steps 32, batch 256, gae_lambda 0.8, gamma 0.98,
+    20 epochs, linear learning rate 1e-3 and clip range 0.2 over its 1e5 steps)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
 
     class Solved(BaseCallback):
         done = False
 
         def _on_step(self) -> bool:
-            buf = self.model.ep_info_buffer
-            if len(buf) >= WINDOW:
-                if float(np.mean([e["r"] for e in list(buf)[-WINDOW:]])) >= SOLVED_AT:
-                    self.done = True
-                    return False
+            if solved([e["r"] for e in self.model.ep_info_buffer], criterion):
+                self.done = True
+                return False
             return True
 
     t0 = time.perf_counter()
-    model = PPO("MlpPolicy", "CartPole-v1", seed=seed, device="cpu")
+    if variant == "defaults":
+        model = PPO("MlpPolicy", "CartPole-v1", seed=seed, device="cpu")
+        budget = max_steps
+    elif variant == "zoo":
+        env = make_vec_env("CartPole-v1", n_envs=8, seed=seed)
+        model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98,
+                    n_epochs=20, ent_coef=0.0, learning_rate=_linear(1e-3),
+                    clip_range=_linear(0.2), seed=seed, device="cpu")
+        budget = ZOO_TOTAL_STEPS
+    else:
+        raise ValueError(f"unknown SB3 variant {variant!r}")
     cb = Solved()
-    model.learn(total_timesteps=max_steps, callback=cb)
+    model.learn(total_timesteps=budget, callback=cb)
     wall = time.perf_counter() - t0
     if not cb.done:
         return float("inf"), float("inf")
     return wall, float(model.num_timesteps)
 
 
+def _median(values) -> float:
+    return float(np.median(values)) if values else float("inf")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (default 5)")
-    ap.add_argument("--max-steps", type=int, default=100_000,
-                    help="env-step budget per run; unsolved runs count as inf")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104],
+                    help="seeds to run (default 100-104, never used to choose our settings)")
+    ap.add_argument("--criterion", choices=["lenient", "strict", "both"], default="both")
+    ap.add_argument("--sb3", nargs="+", choices=["defaults", "zoo"], default=["defaults", "zoo"])
+    ap.add_argument("--max-steps", type=int, default=200_000,
+                    help="env-step budget per run (zoo: its own 1e5); unsolved runs count as inf")
     args = ap.parse_args(argv)
     core.setup_torch()
     import stable_baselines3
     import torch
 
     # Untimed warm-up: one-off imports and first-call costs of both stacks.
-    run_ours(12345, 1024)
-    run_sb3(12345, 256)
-    print(f"CartPole-v1, solved = mean return of the last {WINDOW} episodes >= {SOLVED_AT:g}; "
-          f"torch {torch.__version__}, {torch.get_num_threads()} thread; "
-          f"stable-baselines3 {stable_baselines3.__version__}")
+    run_ours(12345, 1024, "lenient")
+    run_sb3(12345, 256, "lenient")
+    print(f"CartPole-v1; torch {torch.__version__}, {torch.get_num_threads()} thread; "
+          f"stable-baselines3 {stable_baselines3.__version__}; seeds {args.seeds}")
     print(f"ours: {ppo.PPOConfig(env_id='CartPole-v1')}")
-    results = {"ours": [], "sb3": []}
-    runners = {"ours": run_ours, "sb3": run_sb3}
-    for seed in range(args.seeds):
-        order = ("ours", "sb3") if seed % 2 == 0 else ("sb3", "ours")
-        for name in order:
-            wall, steps = runners[name](seed, args.max_steps)
-            results[name].append((wall, steps))
-            print(f"seed {seed}  {name:4s}  wall {wall:7.2f} s  env steps {steps:8.0f}", flush=True)
-    med = {k: (float(np.median([w for w, _ in v])), float(np.median([s for _, s in v])))
-           for k, v in results.items()}
-    for k in ("ours", "sb3"):
-        n_solved = sum(np.isfinite(w) for w, _ in results[k])
-        print(f"{k:4s}: median wall time to solve {med[k][0]:6.2f} s, median env steps "
-              f"{med[k][1]:8.0f}  (solved {n_solved}/{args.seeds})")
-    wall_ratio = med["ours"][0] / med["sb3"][0]
-    step_ratio = med["ours"][1] / med["sb3"][1]
-    print(f"ratio ours/sb3: wall time {wall_ratio:.3f} (goal <= 0.333), "
-          f"env steps {step_ratio:.3f} (goal <= 1)")
-    print(f"goal met: {wall_ratio <= 1 / 3 and step_ratio <= 1.0}")
+    criteria = ["lenient", "strict"] if args.criterion == "both" else [args.criterion]
+    for criterion in criteria:
+        window, target = CRITERIA[criterion]
+        print(f"\n== {criterion}: solved = mean return of the last {window} episodes >= "
+              f"{target:g} ==")
+        names = ["ours"] + [f"sb3-{v}" for v in args.sb3]
+        results = {k: [] for k in names}
+        for i, seed in enumerate(args.seeds):
+            order = names if i % 2 == 0 else names[::-1]   # drift in speed hits all alike
+            for name in order:
+                if name == "ours":
+                    wall, steps = run_ours(seed, args.max_steps, criterion)
+                else:
+                    wall, steps = run_sb3(seed, args.max_steps, criterion, name[4:])
+                results[name].append((wall, steps))
+                print(f"seed {seed}  {name:12s} wall {wall:7.2f} s  env steps {steps:8.0f}",
+                      flush=True)
+        med = {k: (_median([w for w, _ in v]), _median([s for _, s in v]))
+               for k, v in results.items()}
+        for k in names:
+            n_solved = sum(np.isfinite(w) for w, _ in results[k])
+            print(f"{k:12s}: median wall time {med[k][0]:7.2f} s, median env steps "
+                  f"{med[k][1]:8.0f} (solved {n_solved}/{len(args.seeds)})")
+        best_wall = min(med[k][0] for k in names[1:])
+        best_steps = min(med[k][1] for k in names[1:])
+        wall_ratio, step_ratio = med["ours"][0] / best_wall, med["ours"][1] / best_steps
+        goal_w, goal_s = GOALS[criterion]
+        print(f"ratio ours / best SB3: wall time {wall_ratio:.3f} (goal <= {goal_w:.3g}), "
+              f"env steps {step_ratio:.3f} (goal <= {goal_s:.3g}); goal met: "
+              f"{wall_ratio <= goal_w and step_ratio <= goal_s}")
 
 
 if __name__ == "__main__":
