@@ -1225,35 +1225,8 @@ AGENT_LABELS = {"cpo": "CPO", "pppo": "PPPO", "random": "Random", "lagrangian": 
 
 
 def draw_figure3(results: Sequence[RunResult], cost_limit: float = 100.0, horizon: float = 200.0):
-    """Return the matplotlib figure of Figure 3: one row per agent, reward and cost returns.
-
-    As the report drew it: the repetitions of each agent overlaid in one colour, reward return
-    (left) and cost return (right) per iteration, dashed lines at C_max = 100 and at 200.
-    """
-    import matplotlib.pyplot as plt
+    """Return the matplotlib figure of Figure 3 (:func:`pppo_lite.plots.draw_figure3`): one row
+    per agent with its seeds overlaid, reward and cost returns, and a mean +/- s.e. summary row."""
     from pppo_lite import plots
 
-    agents = list(dict.fromkeys(r.algo for r in results))
-    fig, axes = plt.subplots(len(agents), 2, figsize=(11, 2.6 * len(agents)), squeeze=False)
-    for row, algo in enumerate(agents):
-        rs = [r for r in results if r.algo == algo]
-        color = f"C{row}"
-        label = AGENT_LABELS.get(algo, algo)
-        # an iteration is a batch of 5 episodes for the policy-gradient agents and a fixed number
-        # of env steps for sDQN: say how many steps one was, on average, in each row's legend
-        per_it = np.mean([r.history["env_steps"][-1] / len(r.history) for r in rs])
-        for col, key, name in ((0, "return", "reward return J[R]"), (1, "disc_cost", "cost return J[C]")):
-            ax = axes[row, col]
-            plots.plot_runs(ax, [(r.history["iteration"], r.history[key]) for r in rs],
-                            f"{label} ({len(rs)} seeds, {per_it:.0f} env steps/iteration)",
-                            color=color, alpha=0.5)
-            plots.limit_lines(ax, cost_limit, horizon)
-            ax.set_ylim(0, horizon * 1.08)
-            ax.set_ylabel(name)
-            ax.legend(loc="upper left", fontsize=8)
-    for ax in axes[-1]:
-        ax.set_xlabel("iteration")
-    axes[0, 0].set_title("reward return per iteration")
-    axes[0, 1].set_title("cost return per iteration (dashed: C_max = 100, 200)")
-    fig.tight_layout()
-    return fig
+    return plots.draw_figure3(results, cost_limit=cost_limit, horizon=horizon)

@@ -20,3 +20,18 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Every figure the notebooks saved in this run exists as SVG and as a PNG of >= 150 dpi."""
+    from pathlib import Path
+
+    from pppo_lite import plots
+
+    folder = Path(os.environ["PPPO_LITE_FIGURES"])
+    bad = [p.name for p in sorted(folder.glob("*.png"))
+           if not p.with_suffix(".svg").exists() or min(plots.png_dpi(p)) < plots.MIN_DPI - 0.5]
+    bad += [p.name for p in sorted(folder.glob("*.svg")) if not p.with_suffix(".png").exists()]
+    if bad:
+        session.exitstatus = 1
+        print(f"\nfigures without an SVG/PNG twin or below {plots.MIN_DPI} dpi: {bad}")

@@ -319,20 +319,26 @@ def test_draw_figure3_one_row_per_agent_with_every_seed(tmp_path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from pppo_lite import plots
     ex.register_algorithm("fake2", "fake_agents", "FakeConfig")
     specs = ex.plan("fake", [0, 1, 2], iterations=12) + ex.plan("fake2", [0, 1], iterations=30)
     results = ex.run_all(specs, tmp_path, backend="serial")
     fig = ex.draw_figure3(results, cost_limit=100.0, horizon=200.0)
-    axes = np.array(fig.axes).reshape(2, 2)
-    for row, (n_seeds, n_it) in enumerate(((3, 12), (2, 30))):
-        for ax in axes[row]:
+    axes = np.array(fig.axes).reshape(3, 2)              # two agents and the summary row
+    for row, (algo, n_seeds, n_it) in enumerate((("fake", 3, 12), ("fake2", 2, 30))):
+        for col, ax in enumerate(axes[row]):
             runs = [ln for ln in ax.get_lines() if len(ln.get_xdata()) == n_it]
             assert len(runs) == n_seeds                      # every seed drawn, full length
-            assert {100.0, 200.0} <= {ln.get_ydata()[0] for ln in ax.get_lines()
-                                      if len(set(ln.get_ydata())) == 1}   # the dashed limits
-        assert "100 env steps/iteration" in axes[row, 0].get_legend().get_texts()[0].get_text()
+            assert {ln.get_color() for ln in runs} == {plots.COLORS.get(algo, f"C{row}")}
+            flat = {ln.get_ydata()[0] for ln in ax.get_lines() if len(set(ln.get_ydata())) == 1}
+            assert flat == ({200.0} if col == 0 else {100.0})   # horizon on reward, C_max on cost
     np.testing.assert_array_equal(axes[0, 0].get_lines()[0].get_ydata(),
                                   results[0].history["return"])
+    np.testing.assert_array_equal(axes[0, 0].get_lines()[0].get_xdata(),
+                                  results[0].history["env_steps"])   # one x axis: env steps
+    assert all(ax.get_shared_x_axes().joined(axes[0, 0], ax) for ax in axes.flat)
+    assert axes[-1, 0].get_xlabel() == "environment steps"
+    assert all(ax.get_ylabel() for ax in axes.flat)
     plt.close(fig)
 
 
