@@ -170,7 +170,7 @@ def draw_figure3(results, cost_limit: float = 100.0, horizon: float = 200.0):
     One row per agent: its seeds overlaid as thin lines in the agent's colour, reward return
     (left, the horizon dotted) and cost return (right, C_max dashed). The last row summarises
     the agents: the mean over seeds +/- one standard error, each seed's curve interpolated onto
-    a grid of environment steps. Every panel's x axis is environment steps, shared, so a
+    a grid of environment steps that ends where the agent's shortest seed ends. Every panel's x axis is environment steps, shared, so a
     Q-learner's rows (whose iterations are fixed numbers of steps) and the batch agents' rows
     read alike.
     """
