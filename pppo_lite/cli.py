@@ -12,7 +12,7 @@ report's metrics and the honest ones (:mod:`pppo_lite.experiment`).
 :mod:`pppo_lite.experiment`); an interrupted sweep started again resumes where it stopped.
 
 ``figure 3``: run the report's Figure 3 experiment (CPO, PPPO and a random agent, 5 seeds, best
-hyperparameters) and write ``fig3_comparison.png`` into ``build/figures/``.
+hyperparameters) and write ``fig3_comparison.svg`` and ``.png`` into ``build/figures/``.
 
 Bad input (an unknown algorithm, environment, config field, a malformed grid or a results folder
 that cannot be written) exits with code 2 and a one-line message naming it; runs that fail exit
@@ -216,9 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
         "figure", help="reproduce a figure of the report from the command line (3)",
         description="Figure 3: CPO, PPPO and a random agent on CartPoleLeft-v0, 5 seeds each at "
                     "the report's budget (5000 iterations of 5 episodes) with the report's best "
-                    "hyperparameters (or the best of a sweep, --from-sweep); reward and cost "
-                    "returns per iteration with dashed lines at 100 and 200. Writes "
-                    "fig3_comparison.png into build/figures/.")
+                    "hyperparameters (or the best of a sweep, --from-sweep): every seed's reward "
+                    "and cost returns against env steps (the 200-step horizon marked on the "
+                    "reward panels, C_max = 100 dashed on the cost panels) and a mean +/- s.e. "
+                    "row. Writes fig3_comparison.svg and .png into build/figures/.")
     figure.add_argument("number", type=int, choices=[3], help="the figure (3)")
     figure.add_argument("--agents", nargs="+", default=["cpo", "pppo", "random"],
                         help="agents, one row each (default: cpo pppo random; "
