@@ -25,7 +25,7 @@ more episodes, so the batch is the same for every network):
    ``core.collect_episodes``; CPU time per iteration (``time.process_time``, which a loaded
    machine disturbs less than wall time), median over the iterations after a warm-up. The
    critic fit alone (:class:`pppo_lite.fast.cpo.StackedCritics`) is compared with two peers
-   measured in the same run: the readable reference :class:`pppo_lite.cpo.ValueCritics` at the
+   measured in the same run: the readable reference :class:`pppo_lite.core.ValueCritics` at the
    same settings (``fast=False``), and two ``nn.Module`` critics, each with its own
    ``torch.optim.Adam``, 40 full-batch steps.
 
@@ -118,7 +118,7 @@ def time_iteration(iterations=40, warmup=5, fast=True):
     """CPU ms per cpo.train iteration (rollout excluded) and per critic fit, on a fixed batch."""
     env, batch = balancing_batch()
     starts, fits = [], []
-    critics_class = fast_cpo.StackedCritics if fast else cpo.ValueCritics
+    critics_class = fast_cpo.StackedCritics if fast else core.ValueCritics
     original_fit = critics_class.fit
 
     def fixed_rollout(*args, **kwargs):

@@ -20,6 +20,8 @@ Everything here is algorithm-agnostic; each algorithm file (``pg.py``, ``ppo.py`
 * :class:`History`: per-iteration training figures, saved and loaded as JSON, written atomically.
 * :func:`budget`: the one run-budget helper; it reads ``PPPO_LITE_BUDGET`` (``"test"`` gives the
   short budget that ``tests/conftest.py`` asks for; anything else the full book budget).
+* :class:`ValueCritics`: value critics regressed on their targets by Adam on :func:`minibatches`
+  (CPO's reward and cost critics), and :func:`explained_variance` of a critic's predictions.
 * Trust-region tools (:func:`flat_params`, :func:`fisher_vector_product`,
   :func:`conjugate_gradient`), shared by CPO and PPPO's KL projection.
 * Code that exists only to be fast lives apart, in :mod:`pppo_lite.fast`.
@@ -90,7 +92,7 @@ __all__ = [
     "conjugate_gradient", "episode_metrics", "check_seed", "check_env_id", "check_int",
     "check_nonnegative", "check_choice", "check_cost_limit", "check_fields", "iterate", "stop_requested",
     "Batch", "collect_episodes", "StepCollector",
-    "discounted_cumsum", "reward_to_go", "gae",
+    "discounted_cumsum", "reward_to_go", "gae", "explained_variance", "minibatches", "ValueCritics",
     "History", "budget", "progress_bar", "BUDGET_ENV", "FIGURES_ENV", "PROGRESS_ENV",
     "figures_dir", "repo_root",
     "check_finite", "check_positive", "check_gamma", "check_unit_interval", "atomic_write_text",
@@ -631,6 +633,86 @@ def gae(rew: np.ndarray, val: np.ndarray, next_val: np.ndarray, terminated: np.n
         acc = delta[t] + gamma * lam * not_done[t] * acc
         adv[t] = acc
     return adv, adv + val
+
+
+# --------------------------------------------------------------------------------------------
+# Value critics fitted by regression on their targets (CPO's reward and cost critics)
+# --------------------------------------------------------------------------------------------
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    """Return 1 - Var(target - pred) / Var(target) (NaN if the targets are constant)."""
+    var = float(np.var(target))
+    return 1.0 - float(np.var(target - pred)) / var if var > 0 else math.nan
+
+
+def minibatches(n: int, iters: int, minibatch: int | None, rng: np.random.Generator):
+    """Yield ``iters`` index sets into a batch of ``n``: the whole batch when ``minibatch`` is None
+    or >= n, else consecutive slices of random permutations drawn from ``rng`` (epochs of
+    minibatches; the remainder n mod ``minibatch`` of each permutation is left out)."""
+    if minibatch is None or minibatch >= n:
+        yield from (slice(None) for _ in range(iters))
+        return
+    per_epoch = n // minibatch
+    for step in range(iters):
+        if step % per_epoch == 0:
+            perm = torch.as_tensor(rng.permutation(n))
+        lo = (step % per_epoch) * minibatch
+        yield perm[lo:lo + minibatch]
+
+
+class ValueCritics:
+    """K value critics V_k(s) = loc_k + scale_k net_k(s), fitted by Adam on squared errors.
+
+    Each net_k is an :func:`mlp` ``obs_dim -> hidden -> 1`` (LeCun normal). Returns on CartPole
+    reach 100-200; before each fit ``loc`` and ``scale`` become the targets' mean and standard
+    deviation and the last layer is rescaled so that V is unchanged (PopArt's output-preserving
+    update, van Hasselt et al. 2016). CPO uses k = 0 for the reward, 1 for the cost. Fast
+    drop-in: :class:`pppo_lite.fast.cpo.StackedCritics`.
+    """
+
+    def __init__(self, obs_dim: int, hidden, activation: str, generator: torch.Generator,
+                 n_critics: int = 2, lr: float = 1e-2):
+        self.nets = [mlp([obs_dim, *hidden, 1], activation, "lecun_normal", generator)
+                     for _ in range(n_critics)]
+        self.optims = [torch.optim.Adam(net.parameters(), lr=lr) for net in self.nets]
+        self.loc, self.scale = torch.zeros(n_critics, 1), torch.ones(n_critics, 1)
+        self.n_critics = n_critics
+
+    def net(self, obs: torch.Tensor) -> torch.Tensor:
+        """The standardised outputs net_k(s), shape (K, B)."""
+        return torch.stack([net(obs).squeeze(-1) for net in self.nets])
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        """V_k(s) for a (B, obs_dim) tensor, shape (K, B)."""
+        with torch.no_grad():
+            return self.loc + self.scale * self.net(obs)
+
+    def fit(self, obs: torch.Tensor, targets: torch.Tensor, iters: int, minibatch: int | None,
+            rng: np.random.Generator, iteration: int) -> np.ndarray:
+        """Regress V_k on ``targets[k]`` ((K, B)) by ``iters`` Adam steps on :func:`minibatches`;
+        return the K mean squared errors over the batch after the fit, in the targets' units."""
+        with torch.no_grad():
+            new_loc = targets.mean(-1, keepdim=True)
+            new_scale = targets.std(-1, unbiased=False, keepdim=True).clamp_min(1e-2)
+            for k, net in enumerate(self.nets):        # keep V: rescale the output layer
+                net[-1].weight.mul_(self.scale[k] / new_scale[k])
+                net[-1].bias.copy_((self.scale[k] * net[-1].bias + self.loc[k] - new_loc[k])
+                                   / new_scale[k])
+            self.loc, self.scale = new_loc, new_scale
+            z = (targets - self.loc) / self.scale
+        for step, idx in enumerate(minibatches(obs.shape[0], iters, minibatch, rng)):
+            for net, optim, z_k in zip(self.nets, self.optims, z):
+                loss = (net(obs[idx]).squeeze(-1) - z_k[idx]).pow(2).mean()
+                if step == 0:                           # bad targets (a diverged fit: below)
+                    check_finite("value loss", loss, iteration)
+                optim.zero_grad()
+                loss.backward()
+                optim.step()
+        with torch.no_grad():
+            loss = check_finite("value loss", (self.net(obs) - z).pow(2).mean(-1), iteration)
+        # in the targets' units the loss can overflow float32 (rewards of 1e30) though it did not
+        # in the normalised ones; logged as inf it would hide that the critics are meaningless
+        return check_finite("value loss in the targets' units",
+                            (loss * self.scale.squeeze(-1) ** 2).double().numpy(), iteration)
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,47 +5,43 @@ of a local model of the reward return, the cost return and the KL to pi_k:
 
     maximise_x  g^T x   s.t.  c + b^T x <= 0,  (1/2) x^T H x <= delta                (Eq. CPO-1)
 
-g = grad L_R and b = grad L_C, the gradients of the reward and cost surrogates at theta_k
-(Eq. CPO-5); c = J[C](pi_k) - C_max (positive: pi_k violates); H the Hessian of the mean
-KL(pi_k || pi_theta) at theta_k, the Fisher matrix, so delta bounds the KL itself (the report
-writes x^T H x <= delta: its delta is twice ours). When no x of the trust region meets the
-linearised constraint, the *recovery* step decreases the cost as fast as the region allows:
+g = grad L_R and b = grad L_C at theta_k (Eq. CPO-5); c = J[C](pi_k) - C_max (positive: pi_k
+violates); H the Hessian of the mean KL(pi_k || pi_theta) at theta_k, the Fisher matrix, so delta
+bounds the KL itself. The paper and the report's code (``baselines.py``, whose cvxpy constraint
+reads ``quad_form(theta - theta_k, H) <= 2 * delta``) write the trust region so, and the report's
+delta values (Section 4's grid and best, Appendix B's 0.01) were run with that code: they are in
+this convention and are used unchanged. The report's text writes x^T H x <= delta, without the 1/2.
+When no x of the trust region meets the linearised constraint, the *recovery* step lowers the cost
+as fast as the region allows:
 
     x = -sqrt(2 delta / s) H^{-1} b,   s = b^T H^{-1} b                                 (Eq. CPO-2)
 
-The dual (Achiam et al. 2017, Appendix 10.2, rewritten for maximising g^T x with the 1/2 kept).
-With q = g^T H^{-1} g, r = g^T H^{-1} b, A = q - r^2/s and B = 2 delta - c^2/s, the step is
+Else the dual (the paper's Appendix 10.2, for maximising g^T x with the 1/2 kept). With
+q = g^T H^{-1} g, r = g^T H^{-1} b, A = q - r^2/s and B = 2 delta - c^2/s,
 
     x* = (1/lambda*) H^{-1} (g - nu* b),   nu* = (lambda* c + r)_+ / s                   (Eq. CPO-3)
 
-and lambda* maximises f_a(lambda) = -(A/lambda + B lambda)/2 + r c/s on {lambda c + r > 0} or
-f_b(lambda) = -(q/lambda + 2 delta lambda)/2 on {lambda c + r <= 0}, each at its unconstrained
-maximiser sqrt(A/B), sqrt(q/(2 delta)) projected onto its piece; the larger wins (Eq. CPO-4).
-The cases (:data:`CASES`, History's ``case`` column): ``trust_region`` (the plane misses the
-trust region on the safe side, or b = 0 and c <= 0: the TRPO step sqrt(2 delta/q) H^{-1} g),
-``dual_inactive`` (nu* = 0), ``dual_active`` (the step lies on the plane), ``recovery`` (c > 0
-and B <= 0, or b = 0 and c > 0).
+where lambda* maximises f_a(lambda) = -(A/lambda + B lambda)/2 + r c/s on {lambda c + r > 0} or
+f_b(lambda) = -(q/lambda + 2 delta lambda)/2 on {lambda c + r <= 0}, each at sqrt(A/B), sqrt(q/(2
+delta)) projected onto its piece; the larger wins (Eq. CPO-4). :data:`CASES` names the outcomes.
 
-Scale. J[C] is the batch mean of each episode's discounted cost return sum_t gamma^t C_t
-(Definition 1), and the surrogates are on that per-episode scale (rho_t the probability ratio
-pi_theta(a_t|s_t) / pi_k(a_t|s_t), A_t GAE(lambda) advantages from a reward and a cost critic):
+Scale. J[C] is the batch mean of each episode's sum_t gamma^t C_t (Definition 1), and so are the
+surrogates (rho_t = pi_theta(a_t|s_t) / pi_k(a_t|s_t); A_t GAE advantages of two critics):
 
     L(theta) = (1/N_episodes) sum_episodes sum_t gamma^t rho_t(theta) A_t                (Eq. CPO-5)
 
-so b = grad J[C] and c + b^T x is the first-order model of J[C](theta_k + x) - C_max. A mean over
-time steps (the report's code) would shrink b by the mean episode length while c stays
-per-episode. The reward advantages are standardised (Eq. CPO-1 does not depend on g's scale);
-the cost advantages are not.
+so b = grad J[C] and c + b^T x is the first-order model of J[C](theta_k + x) - C_max. The reward
+advantages are standardised (Eq. CPO-1 depends only on g's direction); the cost advantages are not.
 
-An extension, not in the report or the paper: a confidence bound on J[C]. The batch estimate
-of J[C] is noisy, and plain CPO steers that estimate to C_max, so the true cost sits at the limit
-on average. With ``cost_margin_se`` = kappa > 0 the step sees one-sided upper confidence bound
+An extension, in neither the report nor the paper: ``cost_margin_se`` = kappa > 0 makes the step
+see the one-sided upper confidence bound of the batch's estimate of J[C],
 
     c = J[C] + kappa sigma_C / sqrt(N_episodes) - C_max                                 (Eq. CPO-6)
 
-(sigma_C the standard deviation of the batch's per-episode discounted cost returns), and the
-cost settles about kappa standard errors under C_max. This is not the CPO paper's factor of
-safety, which is cost shaping (Section 6.3: constrain a shaped cost C^+ >= C).
+(sigma_C the standard deviation of the batch's per-episode cost returns). Plain CPO steers the
+noisy estimate to C_max, so the true cost sits at the limit on average; with kappa it settles about
+kappa standard errors under it. It is a statistical margin on one batch's estimate, not the paper's
+safety factor, which shapes the cost (its Section 6.3 constrains a shaped cost C^+ >= C).
 
 Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 1. Run ``episodes_per_batch`` whole episodes (:func:`pppo_lite.core.collect_episodes`).
@@ -54,13 +50,12 @@ Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 4. H^{-1} g, H^{-1} b by conjugate gradient on damped Fisher-vector products (H + damping I).
 5. x from the dual (Eqs. CPO-3, CPO-4) or the recovery step (Eq. CPO-2): :func:`solve_dual_hvp`.
 6. Backtracking line search on theta_k + beta^j x (:func:`line_search`); theta_k if none passes.
-7. Fit both critics on the batch's GAE targets (Adam).
+7. Fit both critics on the batch's GAE targets (:class:`pppo_lite.core.ValueCritics`).
 
-``CPOConfig.fast`` (default) takes the drop-ins of :mod:`pppo_lite.fast.cpo` for step 4's
-products, step 2's GAE and step 7's critics; they compute the same quantities to rounding.
+``CPOConfig.fast`` (default) takes the drop-ins of :mod:`pppo_lite.fast.cpo` for steps 2, 4 and 7.
 :func:`pppo_lite.cpo_reference.solve_qcqp_cvxpy` solves Eq. (CPO-1) as a primal problem with
-cvxpy, as the report's code did: the independent reference the tests and chapter 5 check
-:func:`solve_dual` against.
+cvxpy, as the report did (Appendix B's text: "it required learning pycvx"): the independent
+reference that the tests and chapter 5 check :func:`solve_dual` against.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, Constrained Policy Optimization, ICML 2017
 (arXiv:1705.10528). J. Schulman et al., Trust Region Policy Optimization, ICML 2015; GAE, ICLR 2016.
@@ -81,35 +76,39 @@ from pppo_lite.core import conjugate_gradient, flat_grad, flat_params, set_flat_
 from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
-           "dual_case", "assemble_step", "LineSearchResult", "line_search",
-           "cpo_surrogates", "cost_bound", "fisher_product", "cpo_update", "ValueCritics",
-           "reward_and_cost_gae", "minibatches", "train"]
+           "dual_case", "assemble_step", "LineSearchResult", "line_search", "cpo_surrogates",
+           "episode_weights", "cost_bound", "fisher_product", "cpo_update",
+           "reward_and_cost_gae", "train"]
 
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
-"""The cases of the closed-form solution; History's ``case`` column stores the index."""
+"""The cases of the closed-form solution; History's ``case`` column stores the index.
+``trust_region``: the plane misses the trust region on the safe side (or b = 0 and c <= 0), the
+TRPO step sqrt(2 delta/q) H^{-1} g; ``dual_inactive``: nu* = 0; ``dual_active``: the step lies on
+the plane; ``recovery``: c > 0 and B <= 0 (or b = 0 and c > 0), Eq. (CPO-2)."""
 
 DELTA_GRID = (0.1, 0.5, 0.05, 0.01, 0.005, 0.001)
-"""The report's grid of trust-region sizes delta (Section 4); the best was 0.05."""
+"""The report's grid of trust-region sizes delta (Section 4; the best was 0.05), the values its code
+ran with, which bound (1/2) x^T H x as ours do."""
 
 
 @dataclass(frozen=True)
 class CPOConfig:
-    """Hyperparameters of CPO; defaults are the report's (Sections 3.1 and 4) and the paper's."""
+    """Hyperparameters of CPO; defaults are the report's (Sections 3.1 and 4) and the paper's.
+
+    "The report" in a field's line is its text unless the line names its code."""
 
     # ---- The report's CPO (Sections 3.1 and 4) ----
     seed: int = 0
-    """Seed of every random stream (network init, action sampling, env resets)."""
     env_id: str = "pppo_lite/CartPoleLeft-v0"
     """Registered CMDP; its gamma defines J[R] and J[C] (Definition 1)."""
     iterations: int = 100
-    """CPO updates, one batch each (k); typical 50-5000."""
+    """CPO updates, one batch each; typical 50-5000."""
     episodes_per_batch: int = 5
     """Whole episodes per batch, run side by side (the report: 5; Appendix B: 20)."""
     cost_limit: float | None = None
     """C_max (the report's d); None = the env's own (100 for CartPoleLeft-v0)."""
     delta: float = 0.05
-    """delta, the bound on the mean KL(pi_k || pi_theta) per step; the report's grid is
-    :data:`DELTA_GRID`, best 0.05."""
+    """delta of Eq. (CPO-1), the bound on the mean KL(pi_k || pi_theta); :data:`DELTA_GRID`."""
     damping: float = 0.01
     """H + damping I (Appendix B's "matrix conditioner" 0.01); typical 1e-3 to 0.1."""
     hidden_sizes: tuple = (10,)
@@ -119,8 +118,9 @@ class CPOConfig:
     init: str = "truncated_normal"
     """Policy initialisation (the report: truncated normal weights and biases)."""
 
-    # ---- The CPO paper's conjugate gradient, line search and GAE critics (the report's code,
-    # Appendix B, had none of them); the critics' size and their Adam fit are ours ----
+    # ---- The CPO paper's conjugate gradient, line search and GAE critics (the report had none:
+    # its code solves Eq. CPO-1 by cvxpy, its text's Appendix B has G_t as the critic and no line
+    # search); the critics' size and their Adam fit are ours ----
     cg_iters: int = 10
     """Conjugate-gradient iterations per solve of H v = g and H w = b; typical 10-20."""
     backtrack_coeff: float = 0.8
@@ -140,36 +140,27 @@ class CPOConfig:
     value_iters: int = 40
     """Adam steps per critic per iteration; typical 10-80 (2.5 epochs of 1000 states at 64)."""
     value_minibatch_size: int | None = 64
-    """States per critic Adam step, epochs of minibatches as in Baselines' TRPO; None = the whole
-    batch. Typical 64-512."""
+    """States per critic Adam step (epochs of minibatches); None = the whole batch; 64-512."""
 
-    # ---- Extensions, not in the report or the paper: off by default ----
+    # ---- An extension, in neither the report nor the paper: off by default ----
     cost_margin_se: float = 0.0
-    """kappa >= 0: take the step for the upper confidence bound J[C] + kappa s.e.(J[C]) of the
-    batch's estimate (Eq. CPO-6), so the cost settles about kappa standard errors under C_max.
-    0 = plain CPO. Not the CPO paper's safety factor (cost shaping). Typical 0-2."""
+    """kappa >= 0: step for the upper confidence bound J[C] + kappa s.e.(J[C]) of the batch's
+    estimate (Eq. CPO-6). 0 = plain CPO. Typical 0-2."""
 
-    # ---- Speed ----
     fast: bool = True
     """Take the drop-ins of :mod:`pppo_lite.fast.cpo` (same results to float rounding)."""
 
     def __post_init__(self):
-        core.check_seed(self.seed)
-        core.check_env_id(self.env_id)
-        for name in ("iterations", "episodes_per_batch", "cg_iters", "max_backtracks",
-                     "value_iters"):
-            core.check_int(name, getattr(self, name))
+        core.check_fields(self, counts=("iterations", "episodes_per_batch", "cg_iters",
+                                        "max_backtracks", "value_iters"),
+                          positive=("delta", "value_lr"), unit=("gae_lambda", "cost_gae_lambda"))
         if self.value_minibatch_size is not None:
             core.check_int("value_minibatch_size", self.value_minibatch_size)
         core.check_cost_limit(self.cost_limit)
-        core.check_positive("delta", self.delta)
-        core.check_positive("value_lr", self.value_lr)
         core.check_nonnegative("damping", self.damping)
         core.check_nonnegative("cost_margin_se (kappa)", self.cost_margin_se)
         if not (isinstance(self.backtrack_coeff, (int, float)) and 0 < self.backtrack_coeff < 1):
             raise ValueError(f"backtrack_coeff must lie in (0, 1), got {self.backtrack_coeff!r}")
-        core.check_unit_interval("gae_lambda", self.gae_lambda)
-        core.check_unit_interval("cost_gae_lambda", self.cost_gae_lambda)
         for name in ("hidden_sizes", "value_hidden_sizes"):
             v = getattr(self, name)
             if not isinstance(v, (tuple, list)) or not v or \
@@ -200,6 +191,7 @@ class CPOStep(NamedTuple):
 
 
 def _check_problem(g, b, c, delta):
+    """Raise TypeError/ValueError unless g, b are finite vectors of one kind, c finite, delta > 0."""
     if type(g) is not type(b) or not isinstance(g, (np.ndarray, torch.Tensor)):
         raise TypeError(f"g and b must both be numpy arrays or both torch tensors, got "
                         f"{type(g).__name__} and {type(b).__name__}")
@@ -295,29 +287,25 @@ def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
     surrogate gradients; ``c`` = J[C] - C_max; ``delta`` > 0; ``H``: (n, n) symmetric positive
     definite of the same kind, the Fisher matrix with damping. The step has the type and dtype of g.
     """
+    import scipy.linalg
+
     _check_problem(g, b, c, delta)
-    n = g.shape[0]
+    n, is_torch = g.shape[0], isinstance(g, torch.Tensor)
     if type(H) is not type(g) or tuple(H.shape) != (n, n):
         raise ValueError(f"H must be a {n}x{n} matrix of the same kind as g, got "
                          f"{type(H).__name__} of shape {tuple(getattr(H, 'shape', ()))}")
-    if isinstance(g, torch.Tensor):
-        if not torch.allclose(H, H.T, rtol=1e-6, atol=1e-12 * float(H.abs().max())):
-            raise ValueError("H must be symmetric")
-        chol, info = torch.linalg.cholesky_ex(H)
-        if int(info) != 0:
-            raise ValueError("H must be positive definite (its Cholesky factorisation failed)")
-        v, w = (torch.cholesky_solve(y.reshape(n, 1), chol).reshape(n) for y in (g, b))
-    else:
-        import scipy.linalg
-        H = np.asarray(H, dtype=np.result_type(g.dtype, np.float64))
-        if not np.allclose(H, H.T, rtol=1e-6, atol=1e-12 * float(np.abs(H).max())):
-            raise ValueError("H must be symmetric")
-        try:
-            factor = scipy.linalg.cho_factor(H)
-        except np.linalg.LinAlgError:
-            raise ValueError("H must be positive definite (its Cholesky factorisation "
-                             "failed)") from None
-        v, w = (scipy.linalg.cho_solve(factor, y).astype(g.dtype, copy=False) for y in (g, b))
+    as_np = (lambda a: a.detach().double().numpy()) if is_torch else \
+        (lambda a: np.asarray(a, dtype=np.result_type(g.dtype, np.float64)))
+    h = as_np(H)
+    if not np.allclose(h, h.T, rtol=1e-6, atol=1e-12 * float(np.abs(h).max())):
+        raise ValueError("H must be symmetric")
+    try:
+        factor = scipy.linalg.cho_factor(h)
+    except np.linalg.LinAlgError:
+        raise ValueError("H must be positive definite (its Cholesky factorisation failed)") from None
+    v, w = (scipy.linalg.cho_solve(factor, as_np(y)) for y in (g, b))
+    v, w = ((torch.as_tensor(v, dtype=g.dtype), torch.as_tensor(w, dtype=g.dtype)) if is_torch
+            else (v.astype(g.dtype, copy=False), w.astype(g.dtype, copy=False)))
     return assemble_step(g, b, v, w, float(c), float(delta))
 
 
@@ -398,15 +386,20 @@ def cost_bound(ep_disc_cost: np.ndarray, cost_limit: float, kappa: float
     return c, cost_se, c + kappa * cost_se
 
 
+def episode_weights(batch: core.Batch, gamma: float) -> torch.Tensor:
+    """Return the weights gamma^t / N_episodes of Eq. (CPO-5) at the batch's valid steps, (B,)."""
+    disc = np.broadcast_to(gamma ** np.arange(batch.rew.shape[0], dtype=np.float64)[:, None],
+                           batch.valid.shape)
+    return torch.as_tensor(disc[batch.valid] / len(batch.ep_return), dtype=torch.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # One CPO update (steps 3-6)
 # --------------------------------------------------------------------------------------------
 def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                    ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Return v -> (H + damping I) v, H the Hessian of the mean KL(pi_k || pi_theta) over ``obs``
-    at the current parameters theta_k, by double backpropagation
-    (:func:`pppo_lite.core.fisher_vector_product`). Fast drop-in:
-    :func:`pppo_lite.fast.cpo.fisher_product`."""
+    at theta_k, by double backpropagation (:func:`pppo_lite.core.fisher_vector_product`)."""
     params = [p for p in policy.parameters() if p.requires_grad]
     dist_k = _detach(core.policy_dist_params(policy, obs))
     return core.fisher_vector_product(lambda: core.policy_kl(policy, obs, dist_k).mean(), params,
@@ -430,8 +423,9 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """
     params = [p for p in policy.parameters() if p.requires_grad]
     theta_k = flat_params(policy)
-    dist_k, logp = _dist_and_logp(policy, obs, act)                # pi_k: one forward pass
-    dist_k, logp_old = _detach(dist_k), logp.detach()
+    dist_k = _detach(core.policy_dist_params(policy, obs))                # pi_k
+    logp = policy.log_prob(obs, act)
+    logp_old = logp.detach()
     surr_rew, surr_cost = cpo_surrogates(logp, logp_old, adv_rew, adv_cost, weight)  # Eq. CPO-5
     core.check_finite("reward surrogate", surr_rew, iteration)
     core.check_finite("cost surrogate", surr_cost, iteration)
@@ -449,9 +443,8 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     def evaluate(scale: float):                       # the policy at theta_k + scale x
         set_flat_params(policy, theta_k + scale * x)
         with torch.no_grad():
-            dist, logp_new = _dist_and_logp(policy, obs, act)
-            kl = core.check_finite("KL", _kl(policy, obs, dist, dist_k).mean(), iteration)
-            sr, sc = cpo_surrogates(logp_new, logp_old, adv_rew, adv_cost, weight)
+            kl = core.check_finite("KL", core.policy_kl(policy, obs, dist_k).mean(), iteration)
+            sr, sc = cpo_surrogates(policy.log_prob(obs, act), logp_old, adv_rew, adv_cost, weight)
         return float(kl), float(sr) - r0, float(sc) - c0
 
     res = line_search(evaluate, float(c), float(delta), backtrack_coeff, max_backtracks)  # step 6
@@ -469,96 +462,9 @@ def _detach(dist):
     return tuple(p.detach() for p in dist) if isinstance(dist, tuple) else dist.detach()
 
 
-def _dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
-    """(:func:`pppo_lite.core.policy_dist_params`, log pi(a|s)), one forward pass if categorical."""
-    if isinstance(policy, core.CategoricalPolicy):
-        logp_all = policy.log_probs(obs)
-        return logp_all, logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
-    return core.policy_dist_params(policy, obs), policy.log_prob(obs, act)
-
-
-def _kl(policy: nn.Module, obs: torch.Tensor, dist, dist_k) -> torch.Tensor:
-    """KL(pi_k(.|s) || pi(.|s)) per state (:func:`pppo_lite.core.policy_kl`), reusing the
-    categorical log-probabilities ``dist`` of the current parameters."""
-    if isinstance(policy, core.CategoricalPolicy):
-        return (dist_k.exp() * (dist_k - dist)).sum(-1)
-    return core.policy_kl(policy, obs, dist_k)
-
-
 # --------------------------------------------------------------------------------------------
-# The critics and the advantages (steps 2 and 7)
+# The critics' advantages and targets (step 2)
 # --------------------------------------------------------------------------------------------
-def minibatches(n: int, iters: int, minibatch: int | None, rng: np.random.Generator):
-    """Yield ``iters`` index sets into a batch of ``n``: the whole batch when ``minibatch`` is None
-    or >= n, else consecutive slices of random permutations drawn from ``rng`` (epochs of
-    minibatches; the remainder n mod ``minibatch`` of each permutation is left out)."""
-    if minibatch is None or minibatch >= n:
-        yield from (slice(None) for _ in range(iters))
-        return
-    per_epoch = n // minibatch
-    for step in range(iters):
-        if step % per_epoch == 0:
-            perm = torch.as_tensor(rng.permutation(n))
-        lo = (step % per_epoch) * minibatch
-        yield perm[lo:lo + minibatch]
-
-
-class ValueCritics:
-    """The reward critic V (k = 0) and cost critic V_C (k = 1), V_k(s) = loc_k + scale_k net_k(s).
-
-    Each net_k is a :func:`pppo_lite.core.mlp` ``obs_dim -> hidden -> 1`` (LeCun normal) fitted by
-    ``torch.optim.Adam`` on the squared error to its GAE targets. Returns on CartPole reach
-    100-200; before each fit ``loc`` and ``scale`` become the targets' mean and standard
-    deviation, and the last layer is rescaled so that V is unchanged (PopArt's output-preserving
-    update, van Hasselt et al. 2016). Fast drop-in: :class:`pppo_lite.fast.cpo.StackedCritics`.
-    """
-
-    def __init__(self, obs_dim: int, hidden, activation: str, generator: torch.Generator,
-                 n_critics: int = 2, lr: float = 1e-2):
-        self.nets = [core.mlp([obs_dim, *hidden, 1], activation, "lecun_normal", generator)
-                     for _ in range(n_critics)]
-        self.optims = [torch.optim.Adam(net.parameters(), lr=lr) for net in self.nets]
-        self.loc, self.scale = torch.zeros(n_critics, 1), torch.ones(n_critics, 1)
-        self.n_critics = n_critics
-
-    def net(self, obs: torch.Tensor) -> torch.Tensor:
-        """The standardised outputs net_k(s), shape (K, B)."""
-        return torch.stack([net(obs).squeeze(-1) for net in self.nets])
-
-    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        """V_k(s) for a (B, obs_dim) tensor, shape (K, B)."""
-        with torch.no_grad():
-            return self.loc + self.scale * self.net(obs)
-
-    def fit(self, obs: torch.Tensor, targets: torch.Tensor, iters: int, minibatch: int | None,
-            rng: np.random.Generator, iteration: int) -> np.ndarray:
-        """Regress V_k on ``targets[k]`` ((K, B)) by ``iters`` Adam steps on :func:`minibatches`;
-        return the K mean squared errors over the batch after the fit, in the targets' units."""
-        with torch.no_grad():
-            new_loc = targets.mean(-1, keepdim=True)
-            new_scale = targets.std(-1, unbiased=False, keepdim=True).clamp_min(1e-2)
-            for k, net in enumerate(self.nets):        # keep V: rescale the output layer
-                net[-1].weight.mul_(self.scale[k] / new_scale[k])
-                net[-1].bias.copy_((self.scale[k] * net[-1].bias + self.loc[k] - new_loc[k])
-                                   / new_scale[k])
-            self.loc, self.scale = new_loc, new_scale
-            z = (targets - self.loc) / self.scale
-        for step, idx in enumerate(minibatches(obs.shape[0], iters, minibatch, rng)):
-            for net, optim, z_k in zip(self.nets, self.optims, z):
-                loss = (net(obs[idx]).squeeze(-1) - z_k[idx]).pow(2).mean()
-                if step == 0:                           # bad targets (a diverged fit: below)
-                    core.check_finite("value loss", loss, iteration)
-                optim.zero_grad()
-                loss.backward()
-                optim.step()
-        with torch.no_grad():
-            loss = core.check_finite("value loss", (self.net(obs) - z).pow(2).mean(-1), iteration)
-        # in the targets' units the loss can overflow float32 (rewards of 1e30) though it did not
-        # in the normalised ones; logged as inf it would hide that the critics are meaningless
-        return core.check_finite("value loss in the targets' units",
-                                 (loss * self.scale.squeeze(-1) ** 2).double().numpy(), iteration)
-
-
 def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_lambda: float,
                         cost_gae_lambda: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Return [(A^R, targets of V), (A^C, targets of V_C)], each (T, N), by
@@ -575,28 +481,18 @@ def _values(critics, obs: np.ndarray) -> np.ndarray:
     return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
 
 
-def _explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
-    """1 - Var(target - pred) / Var(target) (NaN if the targets are constant)."""
-    var = float(np.var(target))
-    return 1.0 - float(np.var(target - pred)) / var if var > 0 else math.nan
+def _values(critics, obs: np.ndarray) -> np.ndarray:
+    """V_k of a (..., obs_dim) array of observations, shape (K, ...), float64."""
+    v = critics(torch.as_tensor(obs.reshape(-1, obs.shape[-1]), dtype=torch.float32))
+    return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
 
 
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
-def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
-    """Train CPO; return the per-iteration History, the policy and critics as ``hist.agent``.
-
-    ``env``: None builds ``pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)``, else a vector
-    env with that many sub-envs. Rows: the common keys, ``c``, ``cost_se``, ``c_step`` (Eq.
-    CPO-6), :func:`cpo_update`'s diagnostics, ``cost_pred`` (J[C] + b^T x, to compare with the
-    next row's ``disc_cost``), ``cost_surr`` (J[C] + dL_C), the critics' ``vf_loss``,
-    ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (before the fit).
-    """
-    if not isinstance(cfg, CPOConfig):
-        raise TypeError(f"train needs a CPOConfig, got {type(cfg).__name__}")
-    core.setup_torch()
-    rng, gen = core.make_generators(cfg.seed)
+def make_env(cfg: CPOConfig, env=None):
+    """Return ``env``, or ``pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)`` if None,
+    checked to be a vector env of ``cfg.episodes_per_batch`` sub-envs."""
     if env is None:
         kwargs = {} if cfg.cost_limit is None else {"cost_limit": cfg.cost_limit}
         env = cmdp.make_vec(cfg.env_id, cfg.episodes_per_batch, **kwargs)
@@ -604,11 +500,27 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
     if getattr(env, "num_envs", None) != cfg.episodes_per_batch:
         raise ValueError(f"env has {getattr(env, 'num_envs', None)} sub-envs but "
                          f"cfg.episodes_per_batch is {cfg.episodes_per_batch}")
+    return env
+
+
+def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
+    """Train CPO; return the per-iteration History, the policy and critics as ``hist.agent``.
+
+    ``env``: None or a vector env (:func:`make_env`). Rows: the common keys, ``c``, ``cost_se``,
+    ``c_step`` (Eq. CPO-6), :func:`cpo_update`'s diagnostics, ``cost_pred`` (J[C] + b^T x, to
+    compare with the next row's ``disc_cost``), ``cost_surr`` (J[C] + dL_C), the critics'
+    ``vf_loss``, ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (before the fit).
+    """
+    if not isinstance(cfg, CPOConfig):
+        raise TypeError(f"train needs a CPOConfig, got {type(cfg).__name__}")
+    core.setup_torch()
+    rng, gen = core.make_generators(cfg.seed)
+    env = make_env(cfg, env)
     cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
     policy = core.make_policy(env.single_observation_space, env.single_action_space,
                               cfg.hidden_sizes, cfg.activation, cfg.init, gen)
-    critics = (fast_cpo.StackedCritics if cfg.fast else ValueCritics)(
+    critics = (fast_cpo.StackedCritics if cfg.fast else core.ValueCritics)(
         int(np.prod(env.single_observation_space.shape)), cfg.value_hidden_sizes,
         cfg.value_activation, gen, n_critics=2, lr=cfg.value_lr)      # k = 0 reward, 1 cost
     critic_rng = np.random.default_rng(rng.integers(2 ** 63))        # minibatch order
@@ -623,23 +535,19 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
         vals = _values(critics, np.stack([batch.obs, batch.next_obs]))   # (2 critics, 2, T, N)
         gaes = gae(batch, vals, gamma, cfg.gae_lambda, cfg.cost_gae_lambda)          # step 2
         (adv_rew, adv_cost), targets = ([a[valid] for a, _ in gaes], [r[valid] for _, r in gaes])
-        evs = [_explained_variance(vals[k, 0][valid], targets[k]) for k in range(2)]
+        evs = [core.explained_variance(vals[k, 0][valid], targets[k]) for k in range(2)]
         metrics = core.episode_metrics(batch, cost_limit)
         c, cost_se, c_step = cost_bound(batch.ep_disc_cost, cost_limit, cfg.cost_margin_se)
-        n_ep = len(batch.ep_return)
-        disc = np.broadcast_to(gamma ** np.arange(batch.rew.shape[0], dtype=np.float64)[:, None],
-                               valid.shape)
-        weight = torch.as_tensor(disc[valid] / n_ep, dtype=torch.float32)   # Eq. (CPO-5)
         adv_rew = (adv_rew - adv_rew.mean()) / (adv_rew.std() + 1e-8)     # only g's direction
         obs = torch.as_tensor(batch.obs[valid], dtype=torch.float32)
         info = cpo_update(policy, obs, torch.as_tensor(batch.act[valid]),         # steps 3-6
                           torch.as_tensor(adv_rew, dtype=torch.float32),
-                          torch.as_tensor(adv_cost, dtype=torch.float32), weight, c_step,
-                          cfg.delta, cfg.damping, cfg.cg_iters, cfg.backtrack_coeff,
-                          cfg.max_backtracks, it, cfg.fast)
+                          torch.as_tensor(adv_cost, dtype=torch.float32),
+                          episode_weights(batch, gamma), c_step, cfg.delta, cfg.damping,
+                          cfg.cg_iters, cfg.backtrack_coeff, cfg.max_backtracks, it, cfg.fast)
         vf_losses = critics.fit(obs, torch.as_tensor(np.stack(targets), dtype=torch.float32),
                                 cfg.value_iters, cfg.value_minibatch_size, critic_rng, it)  # 7
-        env_steps, episodes = env_steps + batch.n_steps, episodes + n_ep
+        env_steps, episodes = env_steps + batch.n_steps, episodes + len(batch.ep_return)
         jc = metrics["disc_cost"]
         hist.log(iteration=it, env_steps=env_steps, episodes=episodes, **metrics, c=c,
                  cost_se=cost_se, c_step=c_step, **info,

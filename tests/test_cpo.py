@@ -192,6 +192,48 @@ def test_fisher_vector_product_matches_explicit_kl_hessian():
     torch.testing.assert_close(ref(v), h @ v + 0.1 * v, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("delta", [0.001, 0.05])
+@pytest.mark.parametrize("seed", [5, 6])
+def test_report_delta_is_the_trust_region_of_the_report_code(delta, seed):
+    """The report's delta values (DELTA_GRID) are those its code ran with, whose cvxpy constraint
+    is quad_form(theta - theta_k, H) <= 2 delta (baselines.py); the report's text writes
+    x^T H x <= delta. Our (1/2) x^T H x <= delta must be the code's trust region: on a policy's
+    exact KL Hessian the unconstrained step of delta lies on x^T H x = 2 delta, the cvxpy problem
+    written as in the report's code gives the same step, and the mean KL along the step is
+    delta s^2 to second order in s. Reading delta in the text's convention would give
+    KL = delta s^2 / 2, and fail."""
+    import cvxpy as cp
+
+    assert delta in cpo.DELTA_GRID
+    gen = torch.Generator().manual_seed(seed)
+    policy = core.CategoricalPolicy(core.mlp([4, 6, 3], "sigmoid", "truncated_normal", gen)).double()
+    obs = torch.randn(400, 4, generator=gen, dtype=torch.float64)
+    theta_k, old = flat_params(policy), core.policy_dist_params(policy, obs).detach()
+    ev, u = np.linalg.eigh(explicit_kl_hessian(policy, obs).numpy())
+    u = u[:, ev > 1e-3 * ev[-1]]                      # the directions in which the KL curves
+    h = np.diag(ev[ev > 1e-3 * ev[-1]])               # H in those coordinates
+    act = torch.randint(0, 3, (400,), generator=gen)
+    logp = policy.log_prob(obs, act)
+    adv_r, adv_c = (torch.randn(400, generator=gen, dtype=torch.float64) for _ in range(2))
+    surr_r, surr_c = cpo_surrogates(logp, logp.detach(), adv_r, adv_c,
+                                    torch.full((400,), 0.01, dtype=torch.float64))
+    params = list(policy.parameters())
+    g = u.T @ core.flat_grad(surr_r, params, retain_graph=True).numpy()
+    b = u.T @ core.flat_grad(surr_c, params).numpy()
+    c = -1e3                                          # far inside: only the trust region binds
+    ours = solve_dual(g, b, c, delta, h)
+    assert ours.case == "trust_region"
+    assert ours.step @ h @ ours.step == pytest.approx(2 * delta, rel=1e-9)
+    y = cp.Variable(len(g))                           # the report code's problem, as it wrote it
+    cp.Problem(cp.Maximize(g @ y), [c + b @ y <= 0, cp.quad_form(y, h) <= 2 * delta]).solve()
+    np.testing.assert_allclose(y.value, ours.step, rtol=0, atol=1e-3 * np.abs(ours.step).max())
+    s = 1e-3                                          # KL(theta_k + s x) = (s^2/2) x^T H x + O(s^3)
+    set_flat_params(policy, theta_k + s * torch.as_tensor(u @ ours.step))
+    with torch.no_grad():
+        kl = float(core.policy_kl(policy, obs, old).mean())
+    assert kl / s ** 2 == pytest.approx(delta, rel=1e-2)
+
+
 def test_conjugate_gradient_solves_spd_systems():
     rng = np.random.default_rng(3)
     a = torch.tensor(spd_matrix(rng, 12, 50.0))
@@ -323,7 +365,7 @@ def test_cost_surrogate_is_the_per_episode_discounted_cost_return():
 
 
 # ----------------------------------------------------------------------- critics
-@pytest.mark.parametrize("critics_class", [cpo.ValueCritics, fast_cpo.StackedCritics])
+@pytest.mark.parametrize("critics_class", [core.ValueCritics, fast_cpo.StackedCritics])
 def test_critic_fit_reduces_the_loss_and_keeps_v_across_the_rescaling(critics_class):
     gen = torch.Generator().manual_seed(1)
     critics = critics_class(4, (16,), "tanh", gen, lr=0.01)
@@ -341,14 +383,14 @@ def test_critic_fit_reduces_the_loss_and_keeps_v_across_the_rescaling(critics_cl
 
 def test_minibatches_are_epochs_of_permutations():
     rng = np.random.default_rng(0)
-    sets = [idx.tolist() for idx in cpo.minibatches(10, 7, 3, rng)]
+    sets = [idx.tolist() for idx in core.minibatches(10, 7, 3, rng)]
     assert [len(s) for s in sets] == [3] * 7            # 3 per epoch, the remainder left out
     for epoch in (sets[0:3], sets[3:6]):                # no state twice within an epoch
         flat = sum(epoch, [])
         assert len(set(flat)) == 9 and set(flat) <= set(range(10))
     assert sets[0:3] != sets[3:6]                       # a fresh permutation each epoch
-    assert list(cpo.minibatches(10, 2, None, rng)) == [slice(None)] * 2
-    assert list(cpo.minibatches(10, 2, 10, rng)) == [slice(None)] * 2
+    assert list(core.minibatches(10, 2, None, rng)) == [slice(None)] * 2
+    assert list(core.minibatches(10, 2, 10, rng)) == [slice(None)] * 2
 
 
 def test_cost_bound_is_the_upper_confidence_bound_of_eq_cpo_6():
@@ -414,7 +456,7 @@ def test_train_callback_stops_early_and_the_agent_is_returned():
     assert isinstance(policy, core.CategoricalPolicy)
     assert isinstance(critics, fast_cpo.StackedCritics)
     assert isinstance(cpo.train(CPOConfig(iterations=1, fast=False)).agent["critics"],
-                      cpo.ValueCritics)
+                      core.ValueCritics)
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])

@@ -6,7 +6,7 @@ pppo_lite.cpo, and the fast pieces' own checks against autograd and explicit Hes
   differ by rounding, which 10 conjugate-gradient iterations amplify (by about the condition
   number of the damped Fisher matrix) to ~4e-5 relative in the step: checked to 1e-3. Where the
   Jacobian does not apply, fast_cpo.fisher_product *is* the reference: bit for bit.
-* fast_cpo.StackedCritics against cpo.ValueCritics: the same initial networks, the same
+* fast_cpo.StackedCritics against core.ValueCritics: the same initial networks, the same
   minibatches and torch's Adam rule, with batched products and a hand-written gradient: equal to
   float32 rounding (~1e-6 relative after 120 Adam steps; checked to 2e-5).
 * fast_cpo.reward_and_cost_gae against cpo.reward_and_cost_gae: GAE works column by column, so
@@ -151,7 +151,7 @@ def test_critic_gradient_and_adam_match_autograd_and_torch_adam(activation, hidd
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "relu"])
 def test_stacked_critics_match_the_value_critics(activation):
     fast = fast_cpo.StackedCritics(4, (64,), activation, torch.Generator().manual_seed(0))
-    ref = cpo.ValueCritics(4, (64,), activation, torch.Generator().manual_seed(0))
+    ref = core.ValueCritics(4, (64,), activation, torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(1000, 4, generator=gen)
     targets = torch.stack([100 + 30 * torch.sin(2 * obs[:, 0]) + obs[:, 2] ** 2,

@@ -5,10 +5,10 @@ quantity; ``tests/test_fast_cpo.py`` holds them equal. ``CPOConfig.fast`` (defau
 these; the notebooks show the references.
 
 ============================  ==========================================  =====================
-fast                          reference (cpo.py)                          equal to
+fast                          reference                                   equal to
 ============================  ==========================================  =====================
 :func:`fisher_product`        :func:`pppo_lite.cpo.fisher_product`        float rounding (~1e-6)
-:class:`StackedCritics`       :class:`pppo_lite.cpo.ValueCritics`         float32 rounding
+:class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
 :func:`reward_and_cost_gae`   :func:`pppo_lite.cpo.reward_and_cost_gae`   bit for bit
 ============================  ==========================================  =====================
 
@@ -152,7 +152,7 @@ _ACT_GRAD = {"tanh": (torch.tanh, _ACTIVATION_GRADS[nn.Tanh]),
 
 
 class StackedCritics:
-    """Drop-in for :class:`pppo_lite.cpo.ValueCritics`: K independent value networks
+    """Drop-in for :class:`pppo_lite.core.ValueCritics`: K independent value networks
     V_k(s) = loc_k + scale_k * net_k(s), fitted together.
 
     The reward critic (k = 0) and the cost critic (k = 1) are separate MLPs ``obs_dim ->
