@@ -1,8 +1,9 @@
 """Deep Q-learning (Mnih et al. 2015), the value-based unsafe method that sDQN builds on.
 
 Report, Appendix C ("take SDQN code from (6) and implement it, first implementing DQN") and
-Section 3.1, whose Safe DQN learns its Q-functions this way. The report's DQN had no target
-network and bootstrapped through terminal states; this one has neither defect.
+Section 3.1, whose Safe DQN learns its Q-functions this way. The DQN of the report's code (its
+text does not describe one) had no target network and bootstrapped through terminal states; this
+one has neither defect.
 
 Key equations. A Q-network Q_theta(s, a) is regressed on the one-step TD target built from a
 *target network* Q_theta- (a lagged copy of Q_theta):
@@ -81,7 +82,7 @@ class DQNConfig:
     hidden_sizes: tuple = (64, 64)
     """Hidden layer widths of the Q-network."""
     activation: str = "relu"
-    """Hidden activation: "relu", "tanh" or "sigmoid" (the report's networks use sigmoid)."""
+    """Hidden activation: "relu", "tanh" or "sigmoid" (the report's text, Section 4: sigmoid)."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip of each step; > 0."""
     log_interval: int = 1_000

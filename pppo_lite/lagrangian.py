@@ -26,10 +26,12 @@ and we look for its saddle point by alternating two steps once per iteration k:
   standardised over the batch. Dividing by 1 + lambda keeps the step size the same whatever the
   multiplier; the direction is that of R - lambda C.
 
-Both critics regress on their GAE value targets. Data follow the report's protocol (Section 4):
+Both critics regress on their GAE value targets. Data follow the report's protocol (its text,
+Section 4):
 each iteration collects ``episodes_per_batch`` (5) whole episodes with
 :func:`pppo_lite.core.collect_episodes`, so the History is directly comparable with CPO's and
-PPPO's. The networks are the report's PPPO sizes: 10-unit sigmoid layers, LeCun-normal weights.
+PPPO's. The networks are the PPPO sizes of the report's text (Section 4): 10-unit sigmoid layers,
+LeCun-normal weights.
 The policy is :func:`pppo_lite.core.make_policy`'s: a softmax over a ``Discrete`` action space,
 a diagonal Gaussian with a learned state-independent sigma over a 1-d ``Box`` (the suite's
 PointCircle-v0 and PointGather-v0).
@@ -53,14 +55,17 @@ __all__ = ["LagrangianConfig", "policy_steps", "value_steps", "train", "lagrange
 
 @dataclass(frozen=True)
 class LagrangianConfig:
-    """Hyperparameters of PPO-Lagrangian (defaults: the report's protocol, PPO's usual values)."""
+    """Hyperparameters of PPO-Lagrangian (defaults: the report's protocol, PPO's usual values).
+
+    "The report" in a field's line is its text (Section 4) unless the line names its code."""
 
     seed: int = 0
     """Seed of every random stream (weights, actions, environment resets)."""
     env_id: str = "pppo_lite/CartPoleLeft-v0"
     """Registered CMDP id (``pppo_lite.make_vec``)."""
     iterations: int = 1000
-    """Training iterations, one batch of ``episodes_per_batch`` episodes each (report's Figure 3: 5000)."""
+    """Training iterations, one batch of ``episodes_per_batch`` episodes each (the report's code
+    ran Figure 3 for 5000)."""
     episodes_per_batch: int = 5
     """Episodes per batch (the report: 5)."""
     hidden_sizes: tuple[int, ...] = (10, 10)

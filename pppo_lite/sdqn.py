@@ -5,13 +5,17 @@ Report, Section 3.1 ("Lyapunov-based methods"); Chow, Nachum, Duenez-Guzman, Gha
 Q_D; pi_k the current (baseline) policy; x0 the initial state; primes mark target networks.
 
 Q_C and the discounted *stopping time* Q_T = E[sum_{t < T*} gamma^t] of pi_k are learned by
-expected-SARSA targets under pi_k at the next state x' (the report used pi(.|x) and gamma^k):
+expected-SARSA targets under pi_k at the next state x'. (The report's text names Q_T the
+"discounted stopping time Q-value" and gives no target; its code, ``lyapunov_model.py``, regresses
+Q_T on a termination indicator, whose fixed point is gamma^k for k steps to the end, and takes the
+expectations under pi(.|x) at the current state x.)
 
     Q_C(x, a) = c(x, a) + gamma sum_a' pi_k(a'|x') Q_C'(x', a')                    (3.1)
     Q_T(x, a) = 1       + gamma sum_a' pi_k(a'|x') Q_T'(x', a')                    (3.1)
 
-The Lyapunov slack, once at x0 (Chow et al., Eq. 9; the report computed C_max - pi^T Q_C /
-pi^T Q_T at every state), and the Lyapunov Q-function:
+The Lyapunov slack, once at x0 (Chow et al., Eq. 9; the report's text writes
+C_max - pi_k^T Q_D / pi_k^T Q_T, which its code evaluates at every state), and the Lyapunov
+Q-function:
 
     eps = (C_max - E_x0[pi_k^T Q_C(x0)]) / E_x0[pi_k^T Q_T(x0)],  Q_L = Q_C + eps Q_T   (3.2)
 
@@ -44,7 +48,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +59,7 @@ from pppo_lite import cmdp, core
 from pppo_lite.dqn import (EpisodeLog, ReplayBuffer, check_discrete, polyak_update, q_network,
                            td_loss, td_target, updates_due)
 from pppo_lite.fast import sdqn as fast_sdqn
+from pppo_lite.sdqn_reference import solve_lp_pulp  # noqa: F401  (the LP's reference, Eq. 3.3)
 
 __all__ = ["SDQNConfig", "PAPER_PRESET", "SDQNAgent", "train", "solve_lp", "solve_lp_pulp",
            "lyapunov_eps", "report_eps", "pessimistic_eps", "lyapunov_q", "expected_target",
@@ -105,8 +109,8 @@ class SDQNConfig:
     explore_eps: float = 0.02
     """Probability of a uniformly random action on top of pi_k; in [0, 1]."""
     eps_rule: str = "initial"
-    """"initial": Eq. (3.2) at x0 (Chow et al.); "report": the report's C_max - pi^T Q_C /
-    pi^T Q_T at every state (its precedence bug, for chapter 7)."""
+    """"initial": Eq. (3.2) at x0 (Chow et al.); "report": the formula of the report's text,
+    C_max - pi^T Q_C / pi^T Q_T, at every state as its code does (for chapter 7)."""
     hidden_sizes: tuple = (64, 64)
     """Hidden widths of every network."""
     activation: str = "relu"
@@ -140,11 +144,11 @@ class SDQNConfig:
     et al. 2016); False picks it on the target networks."""
 
     def __post_init__(self):
-        core.check_seed(self.seed)
-        core.check_env_id(self.env_id)
-        for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "train_every",
-                     "policy_interval", "policy_iters", "eps_x0_samples", "eps_mc_episodes"):
-            core.check_int(name, getattr(self, name))
+        core.check_fields(self, counts=("total_steps", "num_envs", "buffer_size", "batch_size",
+                                        "train_every", "policy_interval", "policy_iters",
+                                        "eps_x0_samples", "eps_mc_episodes"),
+                          positive=("value_lr", "policy_lr", "max_grad_norm"),
+                          unit=("explore_eps", "cost_margin"))
         core.check_int("learning_starts", self.learning_starts, minimum=0)
         core.check_int("baseline_steps", self.baseline_steps, minimum=0)
         if self.horizon is not None:
@@ -152,13 +156,9 @@ class SDQNConfig:
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size ({self.batch_size}) cannot exceed buffer_size "
                              f"({self.buffer_size})")
-        for name in ("value_lr", "policy_lr", "max_grad_norm"):
-            core.check_positive(name, getattr(self, name))
         core.check_gamma("tau", self.tau)
         if self.reward_gamma is not None:
             core.check_gamma("reward_gamma", self.reward_gamma)
-        core.check_unit_interval("explore_eps", self.explore_eps)
-        core.check_unit_interval("cost_margin", self.cost_margin)
         if self.cost_margin >= 1:
             raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
         core.check_choice("eps_source", self.eps_source, ("episodes", "q", "pessimistic"))
@@ -181,7 +181,7 @@ PAPER_PRESET = SDQNConfig(eps_source="q", cost_margin=0.0, anneal_lr=False, clip
 
 
 # --------------------------------------------------------------------------------------------
-# Eq. (3.3): the per-state linear program, in closed form and by pulp
+# Eq. (3.3): the per-state linear program in closed form (pulp: pppo_lite.sdqn_reference)
 # --------------------------------------------------------------------------------------------
 def lp_inputs(q_r, q_l, pi_k, eps):
     """Return ``(q_r, q_l, pi_k, eps, single)`` as float64 arrays (B, A), (B,), checked."""
@@ -251,49 +251,6 @@ def solve_lp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
     return (pi[0], bool(feasible[0])) if single else (pi, feasible)
 
 
-def solve_lp_pulp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(pi, feasible)``: Eq. (3.3) solved by pulp with CBC, as the report did.
-
-    One pulp problem with B independent blocks. Phase 1 minimises the total violation s_x >= 0
-    of ``(pi - pi_k)^T q_l <= eps + s_x``: a state is feasible iff s_x = 0 (to ``tol``). Phase 2
-    maximises the reward with each s_x held at that least violation, so an infeasible state gets
-    the least-violating policy of best reward, as :func:`solve_lp`. Slow; for tests and benchmarks.
-    """
-    import pulp
-
-    q_r, q_l, pi_k, eps, single = lp_inputs(q_r, q_l, pi_k, eps)
-    n, n_act = q_r.shape
-    b = eps + np.einsum("ba,ba->b", pi_k, q_l)
-
-    def solve(sense, objective, allowance):
-        prob = pulp.LpProblem("lyapunov_lp", sense)
-        pis = [[pulp.LpVariable(f"pi_{x}_{a}", 0, 1) for a in range(n_act)] for x in range(n)]
-        slack = [pulp.LpVariable(f"s_{x}", 0) for x in range(n)]
-        for x in range(n):
-            prob += pulp.lpSum(pis[x]) == 1, f"simplex_{x}"
-        prob += objective(pis, slack)
-        for x in range(n):
-            prob += (pulp.lpSum(float(q_l[x, a]) * pis[x][a] for a in range(n_act))
-                     <= allowance(x, slack)), f"lyapunov_{x}"
-        prob.solve(pulp.PULP_CBC_CMD(msg=False))
-        if pulp.LpStatus[prob.status] != "Optimal":
-            raise RuntimeError(f"pulp ended with status {pulp.LpStatus[prob.status]}")
-        return pis, slack
-
-    with warnings.catch_warnings():   # pulp 3.x announces its 4.0 API on every variable
-        warnings.simplefilter("ignore", DeprecationWarning)
-        _, slack = solve(pulp.LpMinimize, lambda pis, s: pulp.lpSum(s),           # phase 1
-                         lambda x, s: float(b[x]) + s[x])
-        viol = np.array([max(s.value() or 0.0, 0.0) for s in slack])
-        feasible = viol <= tol * max(1.0, np.abs(q_l).max())
-        viol = np.where(feasible, 0.0, viol * (1 + 2e-8) + 1e-9)   # CBC prints 8 digits: pad
-        pis, _ = solve(pulp.LpMaximize, lambda pis, s: pulp.lpSum(                 # phase 2
-            float(q_r[x, a]) * pis[x][a] for x in range(n) for a in range(n_act)),
-            lambda x, s: float(b[x] + viol[x]))
-        pi = np.array([[v.value() for v in row] for row in pis], dtype=float)
-    return (pi[0], bool(feasible[0])) if single else (pi, feasible)
-
-
 # --------------------------------------------------------------------------------------------
 # Eqs. (3.1), (3.2), (3.4), (3.5)
 # --------------------------------------------------------------------------------------------
@@ -353,7 +310,8 @@ def lyapunov_eps(cost_limit: float, pi0, q_c0, q_t0) -> float:
 
 
 def report_eps(cost_limit: float, pi, q_c, q_t) -> np.ndarray:
-    """Return the report's eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state: about C_max, since
+    """Return eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state (the report's text's formula, at every
+    state as its code evaluates it): about C_max, since
     the cost per remaining step is < 1, so its constraint never binds (kept for chapter 7)."""
     pi, q_c, q_t = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi, q_c, q_t))
     return cost_limit - np.sum(pi * q_c, 1) / np.sum(pi * q_t, 1)
