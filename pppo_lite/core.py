@@ -90,7 +90,7 @@ __all__ = [
     "make_generators", "setup_torch", "mlp", "init_linear", "CategoricalPolicy",
     "sample_categorical", "flat_params", "set_flat_params", "flat_grad", "fisher_vector_product",
     "conjugate_gradient", "episode_metrics", "check_seed", "check_env_id", "check_int",
-    "check_nonnegative", "check_choice", "check_cost_limit", "check_fields", "iterate", "stop_requested",
+    "check_nonnegative", "check_choice", "check_cost_limit", "check_fields", "check_sizes", "iterate", "stop_requested",
     "Batch", "collect_episodes", "StepCollector",
     "discounted_cumsum", "reward_to_go", "gae", "explained_variance", "minibatches", "ValueCritics",
     "History", "budget", "progress_bar", "BUDGET_ENV", "FIGURES_ENV", "PROGRESS_ENV",
@@ -167,6 +167,14 @@ def check_cost_limit(cost_limit) -> None:
     """Raise ValueError unless ``cost_limit`` (C_max) is None (the env's) or a number >= 0."""
     if cost_limit is not None:
         check_nonnegative("cost_limit (C_max)", cost_limit)
+
+
+def check_sizes(name: str, sizes) -> None:
+    """Raise ValueError unless ``sizes`` (hidden layer widths) is a non-empty tuple or list of
+    positive integers."""
+    if not isinstance(sizes, (tuple, list)) or not sizes or \
+            any(not isinstance(h, (int, np.integer)) or h < 1 for h in sizes):
+        raise ValueError(f"{name} must be a non-empty tuple of positive integers, got {sizes!r}")
 
 
 def check_fields(cfg, *, counts=(), positive=(), unit=(), nonnegative=(),

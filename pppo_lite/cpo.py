@@ -5,12 +5,11 @@ of a local model of the reward return, the cost return and the KL to pi_k:
 
     maximise_x  g^T x   s.t.  c + b^T x <= 0,  (1/2) x^T H x <= delta                (Eq. CPO-1)
 
-g = grad L_R and b = grad L_C at theta_k (Eq. CPO-5); c = J[C](pi_k) - C_max (positive: pi_k
-violates); H the Hessian of the mean KL(pi_k || pi_theta) at theta_k, the Fisher matrix, so delta
-bounds the KL itself. The paper and the report's code (``baselines.py``, whose cvxpy constraint
-reads ``quad_form(theta - theta_k, H) <= 2 * delta``) write the trust region so, and the report's
-delta values (Section 4's grid and best, Appendix B's 0.01) were run with that code: they are in
-this convention and are used unchanged. The report's text writes x^T H x <= delta, without the 1/2.
+g = grad L_R, b = grad L_C at theta_k (Eq. CPO-5); c = J[C](pi_k) - C_max (> 0: pi_k violates);
+H the Fisher matrix, the Hessian of the mean KL(pi_k || pi_theta) at theta_k, so delta bounds the
+KL itself. The paper writes it so, and so does the report's code (``baselines.py``: ``quad_form(
+theta - theta_k, H) <= 2 * delta``), which ran the report's delta values (Section 4's grid, Appendix
+B's 0.01): they are in this convention and used unchanged. Its text writes x^T H x <= delta.
 When no x of the trust region meets the linearised constraint, the *recovery* step lowers the cost
 as fast as the region allows:
 
@@ -25,37 +24,35 @@ where lambda* maximises f_a(lambda) = -(A/lambda + B lambda)/2 + r c/s on {lambd
 f_b(lambda) = -(q/lambda + 2 delta lambda)/2 on {lambda c + r <= 0}, each at sqrt(A/B), sqrt(q/(2
 delta)) projected onto its piece; the larger wins (Eq. CPO-4). :data:`CASES` names the outcomes.
 
-Scale. J[C] is the batch mean of each episode's sum_t gamma^t C_t (Definition 1), and so are the
+J[C] is the batch mean of each episode's sum_t gamma^t C_t (Definition 1), and so are the
 surrogates (rho_t = pi_theta(a_t|s_t) / pi_k(a_t|s_t); A_t GAE advantages of two critics):
 
     L(theta) = (1/N_episodes) sum_episodes sum_t gamma^t rho_t(theta) A_t                (Eq. CPO-5)
 
-so b = grad J[C] and c + b^T x is the first-order model of J[C](theta_k + x) - C_max. The reward
+so b = grad J[C] and c + b^T x models J[C](theta_k + x) - C_max to first order. The reward
 advantages are standardised (Eq. CPO-1 depends only on g's direction); the cost advantages are not.
 
-An extension, in neither the report nor the paper: ``cost_margin_se`` = kappa > 0 makes the step
-see the one-sided upper confidence bound of the batch's estimate of J[C],
+An extension, in neither the report nor the paper: ``cost_margin_se`` = kappa > 0 lets the step
+see the upper confidence bound of the batch's estimate (sigma_C: the per-episode cost returns' s.d.)
 
     c = J[C] + kappa sigma_C / sqrt(N_episodes) - C_max                                 (Eq. CPO-6)
 
-(sigma_C the standard deviation of the batch's per-episode cost returns). Plain CPO steers the
-noisy estimate to C_max, so the true cost sits at the limit on average; with kappa it settles about
-kappa standard errors under it. It is a statistical margin on one batch's estimate, not the paper's
-safety factor, which shapes the cost (its Section 6.3 constrains a shaped cost C^+ >= C).
+Plain CPO steers the noisy estimate to C_max, so the true cost sits at the limit on average; with
+kappa it settles about kappa standard errors under it. A margin for one batch's sampling error, it
+is not the paper's safety factor, which shapes the cost (Section 6.3: a shaped cost C^+ >= C).
 
 Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 1. Run ``episodes_per_batch`` whole episodes (:func:`pppo_lite.core.collect_episodes`).
 2. A^R, A^C by GAE with the two critics; c from J[C] (Eq. CPO-6; plain c when kappa = 0).
 3. g = grad L_R, b = grad L_C at theta_k (Eq. CPO-5).
 4. H^{-1} g, H^{-1} b by conjugate gradient on damped Fisher-vector products (H + damping I).
-5. x from the dual (Eqs. CPO-3, CPO-4) or the recovery step (Eq. CPO-2): :func:`solve_dual_hvp`.
+5. x from Eqs. (CPO-2)-(CPO-4): :func:`solve_dual_hvp`.
 6. Backtracking line search on theta_k + beta^j x (:func:`line_search`); theta_k if none passes.
 7. Fit both critics on the batch's GAE targets (:class:`pppo_lite.core.ValueCritics`).
 
 ``CPOConfig.fast`` (default) takes the drop-ins of :mod:`pppo_lite.fast.cpo` for steps 2, 4 and 7.
-:func:`pppo_lite.cpo_reference.solve_qcqp_cvxpy` solves Eq. (CPO-1) as a primal problem with
-cvxpy, as the report did (Appendix B's text: "it required learning pycvx"): the independent
-reference that the tests and chapter 5 check :func:`solve_dual` against.
+:mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy, as the report did (Appendix B's text:
+"it required learning pycvx"), the reference the tests and chapter 5 hold :func:`solve_dual` to.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, Constrained Policy Optimization, ICML 2017
 (arXiv:1705.10528). J. Schulman et al., Trust Region Policy Optimization, ICML 2015; GAE, ICLR 2016.
@@ -161,12 +158,8 @@ class CPOConfig:
         core.check_nonnegative("cost_margin_se (kappa)", self.cost_margin_se)
         if not (isinstance(self.backtrack_coeff, (int, float)) and 0 < self.backtrack_coeff < 1):
             raise ValueError(f"backtrack_coeff must lie in (0, 1), got {self.backtrack_coeff!r}")
-        for name in ("hidden_sizes", "value_hidden_sizes"):
-            v = getattr(self, name)
-            if not isinstance(v, (tuple, list)) or not v or \
-                    any(not isinstance(h, (int, np.integer)) or h < 1 for h in v):
-                raise ValueError(f"{name} must be a non-empty tuple of positive integers, "
-                                 f"got {v!r}")
+        core.check_sizes("hidden_sizes", self.hidden_sizes)
+        core.check_sizes("value_hidden_sizes", self.value_hidden_sizes)
         core.check_choice("activation", self.activation, ("sigmoid", "tanh", "relu"))
         core.check_choice("value_activation", self.value_activation, ("sigmoid", "tanh", "relu"))
         core.check_choice("init", self.init, ("lecun_normal", "truncated_normal", "orthogonal"))
@@ -394,7 +387,7 @@ def episode_weights(batch: core.Batch, gamma: float) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------------
-# One CPO update (steps 3-6)
+# One CPO update (steps 3-6), the critics' GAE (step 2) and training
 # --------------------------------------------------------------------------------------------
 def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                    ) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -410,12 +403,11 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
                adv_cost: torch.Tensor, weight: torch.Tensor, c: float, delta: float,
                damping: float = 0.01, cg_iters: int = 10, backtrack_coeff: float = 0.8,
                max_backtracks: int = 10, iteration: int = 0, fast: bool = True) -> dict:
-    """Take one CPO step on ``policy`` in place (steps 3-6 of the pseudocode); return its
-    diagnostics.
+    """Take one CPO step on ``policy`` in place (steps 3-6); return its diagnostics.
 
-    ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost`` and ``weight`` (B,) cover the batch's
-    valid steps; ``c`` = J[C] - C_max (or its bound, Eq. CPO-6); ``fast`` takes
-    :func:`pppo_lite.fast.cpo.fisher_product` for the products. Diagnostics: ``case`` (index into
+    ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost``, ``weight`` (B,): the batch's valid
+    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast`` takes
+    :func:`pppo_lite.fast.cpo.fisher_product`. Diagnostics: ``case`` (index into
     :data:`CASES`), ``kl_mult``, ``cost_mult``, ``kl_model`` ((1/2) x^T H x of the full step),
     ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, ``reward_gain_pred`` and
     ``cost_change_pred`` (g^T x, b^T x of the accepted step), ``surr_reward_change``,
@@ -462,9 +454,6 @@ def _detach(dist):
     return tuple(p.detach() for p in dist) if isinstance(dist, tuple) else dist.detach()
 
 
-# --------------------------------------------------------------------------------------------
-# The critics' advantages and targets (step 2)
-# --------------------------------------------------------------------------------------------
 def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_lambda: float,
                         cost_gae_lambda: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Return [(A^R, targets of V), (A^C, targets of V_C)], each (T, N), by
@@ -481,15 +470,6 @@ def _values(critics, obs: np.ndarray) -> np.ndarray:
     return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
 
 
-def _values(critics, obs: np.ndarray) -> np.ndarray:
-    """V_k of a (..., obs_dim) array of observations, shape (K, ...), float64."""
-    v = critics(torch.as_tensor(obs.reshape(-1, obs.shape[-1]), dtype=torch.float32))
-    return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
-
-
-# --------------------------------------------------------------------------------------------
-# Training
-# --------------------------------------------------------------------------------------------
 def make_env(cfg: CPOConfig, env=None):
     """Return ``env``, or ``pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)`` if None,
     checked to be a vector env of ``cfg.episodes_per_batch`` sub-envs."""

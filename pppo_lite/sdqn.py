@@ -169,10 +169,7 @@ class SDQNConfig:
                 or self.cost_bounds[0] > self.cost_bounds[1]):
             raise ValueError(f"cost_bounds must be None or finite (c_lo, c_hi) with c_lo <= c_hi, "
                              f"got {self.cost_bounds!r}")
-        if not self.hidden_sizes or any(not isinstance(h, (int, np.integer)) or h < 1
-                                        for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be a non-empty tuple of positive ints, "
-                             f"got {self.hidden_sizes!r}")
+        core.check_sizes("hidden_sizes", self.hidden_sizes)
 
 
 PAPER_PRESET = SDQNConfig(eps_source="q", cost_margin=0.0, anneal_lr=False, clip_q_t=False,
