@@ -108,9 +108,6 @@ class SDQNConfig:
     is stated (Eqs. 3.1 and 3.2 always use it); DQN's 0.99 is a training device."""
     explore_eps: float = 0.02
     """Probability of a uniformly random action on top of pi_k; in [0, 1]."""
-    eps_rule: str = "initial"
-    """"initial": Eq. (3.2) at x0 (Chow et al.); "report": the formula of the report's text,
-    C_max - pi^T Q_C / pi^T Q_T, at every state as its code does (for chapter 7)."""
     hidden_sizes: tuple = (64, 64)
     """Hidden widths of every network."""
     activation: str = "relu"
@@ -162,7 +159,6 @@ class SDQNConfig:
         if self.cost_margin >= 1:
             raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
         core.check_choice("eps_source", self.eps_source, ("episodes", "q", "pessimistic"))
-        core.check_choice("eps_rule", self.eps_rule, ("initial", "report"))
         core.check_choice("loss", self.loss, ("huber", "mse"))
         if self.cost_bounds is not None and (
                 len(self.cost_bounds) != 2 or not all(np.isfinite(self.cost_bounds))
@@ -307,9 +303,9 @@ def lyapunov_eps(cost_limit: float, pi0, q_c0, q_t0) -> float:
 
 
 def report_eps(cost_limit: float, pi, q_c, q_t) -> np.ndarray:
-    """Return eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state (the report's text's formula, at every
-    state as its code evaluates it): about C_max, since
-    the cost per remaining step is < 1, so its constraint never binds (kept for chapter 7)."""
+    """Return eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state, the formula of the report's text
+    evaluated at every state as its code does (chapter 7 shows it): about C_max, since the cost per
+    remaining step is < 1, so its constraint never binds."""
     pi, q_c, q_t = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi, q_c, q_t))
     return cost_limit - np.sum(pi * q_c, 1) / np.sum(pi * q_t, 1)
 
@@ -403,9 +399,6 @@ class SDQNAgent:
         pi_k = pi_k / pi_k.sum(1, keepdims=True)
         if not np.isfinite(self.eps):                     # no constraint yet: greedy in Q_R
             return q_r, np.zeros_like(q_r), pi_k, np.zeros(len(q_r))
-        if self.cfg.eps_rule == "report":
-            eps = report_eps(self.cost_limit, pi_k, q_c, q_t)
-            return q_r, q_c + eps[:, None] * q_t, pi_k, eps
         return q_r, lyapunov_q(q_c, q_t, self.eps), pi_k, np.full(len(q_r), self.eps)
 
     @torch.no_grad()
@@ -534,9 +527,6 @@ def update_eps(agent: SDQNAgent, run: Run, horizon: int) -> dict:
     p0 = agent.pi_k(feat0)
     d_q, t_q = float(np.mean((p0 * q_c0).sum(1))), float(np.mean((p0 * q_t0).sum(1)))
     diag = {"q_c0": d_q, "q_t0": t_q}
-    if cfg.eps_rule == "report":    # the per-state eps of lp_problem; shown at x0
-        agent.eps = 0.0
-        return {**diag, "eps": float(np.mean(report_eps(agent.cost_limit, p0, q_c0, q_t0)))}
     n_mc = min(cfg.eps_mc_episodes, len(run.ep_disc_cost))
     d_mc = float(np.mean(run.ep_disc_cost[-n_mc:])) if n_mc else None
     t_mc = float(np.mean(run.ep_disc_len[-n_mc:])) if n_mc else None

@@ -340,7 +340,7 @@ def test_agent_learns_the_chain_stopping_time_cost_and_eps():
 @pytest.mark.parametrize("kw, match", [
     (dict(value_lr=0.0), "value_lr"), (dict(policy_lr=-1.0), "policy_lr"), (dict(tau=0.0), "tau"),
     (dict(batch_size=0), "batch_size"), (dict(cost_margin=1.0), "cost_margin"),
-    (dict(eps_rule="x"), "eps_rule"), (dict(explore_eps=2.0), "explore_eps"),
+    (dict(explore_eps=2.0), "explore_eps"),
     (dict(horizon=0), "horizon"), (dict(policy_iters=0), "policy_iters"),
     (dict(loss="l1"), "loss"), (dict(eps_mc_episodes=0), "eps_mc_episodes"),
     (dict(eps_source="x"), "eps_source"), (dict(cost_bounds=(1.0, 0.0)), "cost_bounds"),
