@@ -74,7 +74,7 @@ from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
            "dual_case", "assemble_step", "LineSearchResult", "line_search", "cpo_surrogates",
-           "episode_weights", "cost_bound", "fisher_product", "cpo_update",
+           "episode_weights", "cost_bound", "fisher_product", "cpo_update", "logp_and_kl",
            "reward_and_cost_gae", "train"]
 
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
@@ -184,7 +184,8 @@ class CPOStep(NamedTuple):
 
 
 def _check_problem(g, b, c, delta):
-    """Raise TypeError/ValueError unless g, b are finite vectors of one kind, c finite, delta > 0."""
+    """Raise TypeError or ValueError unless g, b are finite vectors of one kind, c is finite and
+    delta > 0."""
     if type(g) is not type(b) or not isinstance(g, (np.ndarray, torch.Tensor)):
         raise TypeError(f"g and b must both be numpy arrays or both torch tensors, got "
                         f"{type(g).__name__} and {type(b).__name__}")
@@ -295,7 +296,8 @@ def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
     try:
         factor = scipy.linalg.cho_factor(h)
     except np.linalg.LinAlgError:
-        raise ValueError("H must be positive definite (its Cholesky factorisation failed)") from None
+        raise ValueError("H must be positive definite (its Cholesky factorisation "
+                         "failed)") from None
     v, w = (scipy.linalg.cho_solve(factor, as_np(y)) for y in (g, b))
     v, w = ((torch.as_tensor(v, dtype=g.dtype), torch.as_tensor(w, dtype=g.dtype)) if is_torch
             else (v.astype(g.dtype, copy=False), w.astype(g.dtype, copy=False)))
@@ -432,11 +434,14 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     kl_model = 0.5 * float(x @ fvp(x))               # before the graph's weights move
     r0, c0 = float(surr_rew.detach()), float(surr_cost.detach())
 
+    measures = fast_cpo.logp_and_kl if fast else logp_and_kl
+
     def evaluate(scale: float):                       # the policy at theta_k + scale x
         set_flat_params(policy, theta_k + scale * x)
         with torch.no_grad():
-            kl = core.check_finite("KL", core.policy_kl(policy, obs, dist_k).mean(), iteration)
-            sr, sc = cpo_surrogates(policy.log_prob(obs, act), logp_old, adv_rew, adv_cost, weight)
+            logp_new, kl = measures(policy, obs, act, dist_k)
+            kl = core.check_finite("KL", kl.mean(), iteration)
+            sr, sc = cpo_surrogates(logp_new, logp_old, adv_rew, adv_cost, weight)
         return float(kl), float(sr) - r0, float(sc) - c0
 
     res = line_search(evaluate, float(c), float(delta), backtrack_coeff, max_backtracks)  # step 6
@@ -448,6 +453,14 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
             "cost_change_pred": res.scale * sol.cost_change,
             "surr_reward_change": res.reward_change, "surr_cost_change": res.cost_change,
             "g_norm": float(g.norm()), "b_norm": float(b.norm())}
+
+
+def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return (log pi(a|s), KL(pi_k(.|s) || pi(.|s))), both (B,), at the current parameters;
+    ``dist_k`` is :func:`pppo_lite.core.policy_dist_params` of pi_k. Fast drop-in (one forward
+    pass): :func:`pppo_lite.fast.cpo.logp_and_kl`."""
+    return policy.log_prob(obs, act), core.policy_kl(policy, obs, dist_k)
 
 
 def _detach(dist):
@@ -489,7 +502,8 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
     ``env``: None or a vector env (:func:`make_env`). Rows: the common keys, ``c``, ``cost_se``,
     ``c_step`` (Eq. CPO-6), :func:`cpo_update`'s diagnostics, ``cost_pred`` (J[C] + b^T x, to
     compare with the next row's ``disc_cost``), ``cost_surr`` (J[C] + dL_C), the critics'
-    ``vf_loss``, ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (before the fit).
+    ``vf_loss``, ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (before the
+    fit).
     """
     if not isinstance(cfg, CPOConfig):
         raise TypeError(f"train needs a CPOConfig, got {type(cfg).__name__}")

@@ -206,7 +206,8 @@ def test_report_delta_is_the_trust_region_of_the_report_code(delta, seed):
 
     assert delta in cpo.DELTA_GRID
     gen = torch.Generator().manual_seed(seed)
-    policy = core.CategoricalPolicy(core.mlp([4, 6, 3], "sigmoid", "truncated_normal", gen)).double()
+    net = core.mlp([4, 6, 3], "sigmoid", "truncated_normal", gen)
+    policy = core.CategoricalPolicy(net).double()
     obs = torch.randn(400, 4, generator=gen, dtype=torch.float64)
     theta_k, old = flat_params(policy), core.policy_dist_params(policy, obs).detach()
     ev, u = np.linalg.eigh(explicit_kl_hessian(policy, obs).numpy())

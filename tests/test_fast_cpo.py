@@ -98,6 +98,19 @@ def _update_problem():
     return policy, obs, act, adv_rew, adv_cost, torch.full((len(act),), 1 / 20)
 
 
+def test_fast_logp_and_kl_is_the_reference_bit_for_bit():
+    policy, obs, act, *_ = _update_problem()
+    dist_k = core.policy_dist_params(policy, obs).detach()
+    theta = core.flat_params(policy)
+    noise = torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
+    core.set_flat_params(policy, theta + 0.3 * noise)                # a step away from pi_k
+    with torch.no_grad():
+        fast, ref = fast_cpo.logp_and_kl(policy, obs, act, dist_k), cpo.logp_and_kl(
+            policy, obs, act, dist_k)
+    assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
+    assert float(ref[1].mean()) > 1e-3                               # a KL is measured
+
+
 def test_cpo_update_fast_matches_the_reference_in_every_case():
     policy, obs, act, adv_rew, adv_cost, weight = _update_problem()
     theta_k = core.flat_params(policy)

@@ -10,6 +10,7 @@ fast                          reference                                   equal 
 :func:`fisher_product`        :func:`pppo_lite.cpo.fisher_product`        float rounding (~1e-6)
 :class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
 :func:`reward_and_cost_gae`   :func:`pppo_lite.cpo.reward_and_cost_gae`   bit for bit
+:func:`logp_and_kl`           :func:`pppo_lite.cpo.logp_and_kl`           bit for bit
 ============================  ==========================================  =====================
 
 Why: the report's policy has 72 parameters and the critics 64 hidden units, so on a CPU a CPO
@@ -32,7 +33,7 @@ from torch import nn
 from pppo_lite import core
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
-           "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
+           "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -140,6 +141,19 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
         from pppo_lite.cpo import fisher_product as reference
         fvp = reference(policy, obs, damping)
     return fvp
+
+
+def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop-in for :func:`pppo_lite.cpo.logp_and_kl`: for a categorical policy, log pi(a|s) and the
+    KL from one forward pass (the line search measures every candidate step), bit for bit the
+    reference's; the reference otherwise."""
+    if not isinstance(policy, core.CategoricalPolicy):
+        from pppo_lite.cpo import logp_and_kl as reference
+        return reference(policy, obs, act, dist_k)
+    logp_all = policy.log_probs(obs)
+    logp = logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
+    return logp, (dist_k.exp() * (dist_k - logp_all)).sum(-1)
 
 
 # --------------------------------------------------------------------------------------------
