@@ -74,7 +74,7 @@ from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
            "dual_case", "assemble_step", "LineSearchResult", "line_search", "cpo_surrogates",
-           "episode_weights", "cost_bound", "fisher_product", "cpo_update", "logp_and_kl",
+           "episode_weights", "cost_bound", "fisher_product", "cpo_update", "dist_and_logp", "logp_and_kl",
            "reward_and_cost_gae", "train"]
 
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
@@ -408,8 +408,8 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """Take one CPO step on ``policy`` in place (steps 3-6); return its diagnostics.
 
     ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost``, ``weight`` (B,): the batch's valid
-    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast`` takes
-    :func:`pppo_lite.fast.cpo.fisher_product`. Diagnostics: ``case`` (index into
+    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast`` takes the drop-ins of
+    :mod:`pppo_lite.fast.cpo`. Diagnostics: ``case`` (index into
     :data:`CASES`), ``kl_mult``, ``cost_mult``, ``kl_model`` ((1/2) x^T H x of the full step),
     ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, ``reward_gain_pred`` and
     ``cost_change_pred`` (g^T x, b^T x of the accepted step), ``surr_reward_change``,
@@ -417,9 +417,10 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """
     params = [p for p in policy.parameters() if p.requires_grad]
     theta_k = flat_params(policy)
-    dist_k = _detach(core.policy_dist_params(policy, obs))                # pi_k
-    logp = policy.log_prob(obs, act)
-    logp_old = logp.detach()
+    dist_and_logp_, logp_and_kl_ = ((fast_cpo.dist_and_logp, fast_cpo.logp_and_kl) if fast
+                                    else (dist_and_logp, logp_and_kl))
+    dist_k, logp = dist_and_logp_(policy, obs, act)                 # pi_k
+    dist_k, logp_old = _detach(dist_k), logp.detach()
     surr_rew, surr_cost = cpo_surrogates(logp, logp_old, adv_rew, adv_cost, weight)  # Eq. CPO-5
     core.check_finite("reward surrogate", surr_rew, iteration)
     core.check_finite("cost surrogate", surr_cost, iteration)
@@ -434,12 +435,10 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     kl_model = 0.5 * float(x @ fvp(x))               # before the graph's weights move
     r0, c0 = float(surr_rew.detach()), float(surr_cost.detach())
 
-    measures = fast_cpo.logp_and_kl if fast else logp_and_kl
-
     def evaluate(scale: float):                       # the policy at theta_k + scale x
         set_flat_params(policy, theta_k + scale * x)
         with torch.no_grad():
-            logp_new, kl = measures(policy, obs, act, dist_k)
+            logp_new, kl = logp_and_kl_(policy, obs, act, dist_k)
             kl = core.check_finite("KL", kl.mean(), iteration)
             sr, sc = cpo_surrogates(logp_new, logp_old, adv_rew, adv_cost, weight)
         return float(kl), float(sr) - r0, float(sc) - c0
@@ -453,6 +452,12 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
             "cost_change_pred": res.scale * sol.cost_change,
             "surr_reward_change": res.reward_change, "surr_cost_change": res.cost_change,
             "g_norm": float(g.norm()), "b_norm": float(b.norm())}
+
+
+def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
+    """Return (:func:`pppo_lite.core.policy_dist_params`, log pi(a|s)) at the current parameters.
+    Fast drop-in (one forward pass): :func:`pppo_lite.fast.cpo.dist_and_logp`."""
+    return core.policy_dist_params(policy, obs), policy.log_prob(obs, act)
 
 
 def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k

@@ -98,9 +98,15 @@ def _update_problem():
     return policy, obs, act, adv_rew, adv_cost, torch.full((len(act),), 1 / 20)
 
 
-def test_fast_logp_and_kl_is_the_reference_bit_for_bit():
+def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
     policy, obs, act, *_ = _update_problem()
-    dist_k = core.policy_dist_params(policy, obs).detach()
+    fast, ref = fast_cpo.dist_and_logp(policy, obs, act), cpo.dist_and_logp(policy, obs, act)
+    assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
+    params = list(policy.parameters())                               # and so are their gradients
+    for a, b in zip(torch.autograd.grad(fast[1].sum(), params),
+                    torch.autograd.grad(ref[1].sum(), params)):
+        assert torch.equal(a, b)
+    dist_k = ref[0].detach()
     theta = core.flat_params(policy)
     noise = torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
     core.set_flat_params(policy, theta + 0.3 * noise)                # a step away from pi_k

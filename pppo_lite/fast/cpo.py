@@ -10,6 +10,7 @@ fast                          reference                                   equal 
 :func:`fisher_product`        :func:`pppo_lite.cpo.fisher_product`        float rounding (~1e-6)
 :class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
 :func:`reward_and_cost_gae`   :func:`pppo_lite.cpo.reward_and_cost_gae`   bit for bit
+:func:`dist_and_logp`         :func:`pppo_lite.cpo.dist_and_logp`         bit for bit
 :func:`logp_and_kl`           :func:`pppo_lite.cpo.logp_and_kl`           bit for bit
 ============================  ==========================================  =====================
 
@@ -33,7 +34,7 @@ from torch import nn
 from pppo_lite import core
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
-           "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
+           "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -141,6 +142,16 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
         from pppo_lite.cpo import fisher_product as reference
         fvp = reference(policy, obs, damping)
     return fvp
+
+
+def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
+    """Drop-in for :func:`pppo_lite.cpo.dist_and_logp`: for a categorical policy, log pi(.|s) and
+    log pi(a|s) from one forward pass, bit for bit the reference's; the reference otherwise."""
+    if not isinstance(policy, core.CategoricalPolicy):
+        from pppo_lite.cpo import dist_and_logp as reference
+        return reference(policy, obs, act)
+    logp_all = policy.log_probs(obs)
+    return logp_all, logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
 
 
 def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
