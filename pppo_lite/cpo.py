@@ -8,8 +8,8 @@ of a local model of the reward return, the cost return and the KL to pi_k:
 g = grad L_R, b = grad L_C at theta_k (Eq. CPO-5); c = J[C](pi_k) - C_max (> 0: pi_k violates);
 H the Fisher matrix, the Hessian of the mean KL(pi_k || pi_theta) at theta_k, so delta bounds the
 KL itself. The paper writes it so, and so does the report's code (``baselines.py``: ``quad_form(
-theta - theta_k, H) <= 2 * delta``), which ran the report's delta values (Section 4's grid, Appendix
-B's 0.01): they are in this convention and used unchanged. Its text writes x^T H x <= delta.
+theta - theta_k, H) <= 2 * delta``), which ran Section 4's grid of delta values: they are in this
+convention and used unchanged, as is Appendix B's 0.01. Its text writes x^T H x <= delta.
 When no x of the trust region meets the linearised constraint, the *recovery* step lowers the cost
 as fast as the region allows:
 
