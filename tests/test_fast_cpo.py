@@ -6,7 +6,7 @@ pppo_lite.cpo, and the fast pieces' own checks against autograd and explicit Hes
   differ by rounding, which 10 conjugate-gradient iterations amplify (by about the condition
   number of the damped Fisher matrix) to ~4e-5 relative in the step: checked to 1e-3. Where the
   Jacobian does not apply, fast_cpo.fisher_product *is* the reference: bit for bit.
-* fast_cpo.StackedCritics against cpo.ValueCritics: the same initial networks, the same
+* fast_cpo.StackedCritics against core.ValueCritics: the same initial networks, the same
   minibatches and torch's Adam rule, with batched products and a hand-written gradient: equal to
   float32 rounding (~1e-6 relative after 120 Adam steps; checked to 2e-5).
 * fast_cpo.reward_and_cost_gae against cpo.reward_and_cost_gae: GAE works column by column, so
@@ -98,6 +98,25 @@ def _update_problem():
     return policy, obs, act, adv_rew, adv_cost, torch.full((len(act),), 1 / 20)
 
 
+def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
+    policy, obs, act, *_ = _update_problem()
+    fast, ref = fast_cpo.dist_and_logp(policy, obs, act), cpo.dist_and_logp(policy, obs, act)
+    assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
+    params = list(policy.parameters())                               # and so are their gradients
+    for a, b in zip(torch.autograd.grad(fast[1].sum(), params),
+                    torch.autograd.grad(ref[1].sum(), params)):
+        assert torch.equal(a, b)
+    dist_k = ref[0].detach()
+    theta = core.flat_params(policy)
+    noise = torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
+    core.set_flat_params(policy, theta + 0.3 * noise)                # a step away from pi_k
+    with torch.no_grad():
+        fast, ref = fast_cpo.logp_and_kl(policy, obs, act, dist_k), cpo.logp_and_kl(
+            policy, obs, act, dist_k)
+    assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
+    assert float(ref[1].mean()) > 1e-3                               # a KL is measured
+
+
 def test_cpo_update_fast_matches_the_reference_in_every_case():
     policy, obs, act, adv_rew, adv_cost, weight = _update_problem()
     theta_k = core.flat_params(policy)
@@ -151,7 +170,7 @@ def test_critic_gradient_and_adam_match_autograd_and_torch_adam(activation, hidd
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "relu"])
 def test_stacked_critics_match_the_value_critics(activation):
     fast = fast_cpo.StackedCritics(4, (64,), activation, torch.Generator().manual_seed(0))
-    ref = cpo.ValueCritics(4, (64,), activation, torch.Generator().manual_seed(0))
+    ref = core.ValueCritics(4, (64,), activation, torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(1000, 4, generator=gen)
     targets = torch.stack([100 + 30 * torch.sin(2 * obs[:, 0]) + obs[:, 2] ** 2,

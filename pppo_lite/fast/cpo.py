@@ -5,11 +5,13 @@ quantity; ``tests/test_fast_cpo.py`` holds them equal. ``CPOConfig.fast`` (defau
 these; the notebooks show the references.
 
 ============================  ==========================================  =====================
-fast                          reference (cpo.py)                          equal to
+fast                          reference                                   equal to
 ============================  ==========================================  =====================
 :func:`fisher_product`        :func:`pppo_lite.cpo.fisher_product`        float rounding (~1e-6)
-:class:`StackedCritics`       :class:`pppo_lite.cpo.ValueCritics`         float32 rounding
+:class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
 :func:`reward_and_cost_gae`   :func:`pppo_lite.cpo.reward_and_cost_gae`   bit for bit
+:func:`dist_and_logp`         :func:`pppo_lite.cpo.dist_and_logp`         bit for bit
+:func:`logp_and_kl`           :func:`pppo_lite.cpo.logp_and_kl`           bit for bit
 ============================  ==========================================  =====================
 
 Why: the report's policy has 72 parameters and the critics 64 hidden units, so on a CPU a CPO
@@ -32,7 +34,7 @@ from torch import nn
 from pppo_lite import core
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
-           "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
+           "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -142,6 +144,29 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
     return fvp
 
 
+def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
+    """Drop-in for :func:`pppo_lite.cpo.dist_and_logp`: for a categorical policy, log pi(.|s) and
+    log pi(a|s) from one forward pass, bit for bit the reference's; the reference otherwise."""
+    if not isinstance(policy, core.CategoricalPolicy):
+        from pppo_lite.cpo import dist_and_logp as reference
+        return reference(policy, obs, act)
+    logp_all = policy.log_probs(obs)
+    return logp_all, logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
+
+
+def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop-in for :func:`pppo_lite.cpo.logp_and_kl`: for a categorical policy, log pi(a|s) and the
+    KL from one forward pass (the line search measures every candidate step), bit for bit the
+    reference's; the reference otherwise."""
+    if not isinstance(policy, core.CategoricalPolicy):
+        from pppo_lite.cpo import logp_and_kl as reference
+        return reference(policy, obs, act, dist_k)
+    logp_all = policy.log_probs(obs)
+    logp = logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
+    return logp, (dist_k.exp() * (dist_k - logp_all)).sum(-1)
+
+
 # --------------------------------------------------------------------------------------------
 # Both critics in one batched pass, with the gradient and Adam written out
 # --------------------------------------------------------------------------------------------
@@ -152,7 +177,7 @@ _ACT_GRAD = {"tanh": (torch.tanh, _ACTIVATION_GRADS[nn.Tanh]),
 
 
 class StackedCritics:
-    """Drop-in for :class:`pppo_lite.cpo.ValueCritics`: K independent value networks
+    """Drop-in for :class:`pppo_lite.core.ValueCritics`: K independent value networks
     V_k(s) = loc_k + scale_k * net_k(s), fitted together.
 
     The reward critic (k = 0) and the cost critic (k = 1) are separate MLPs ``obs_dim ->
