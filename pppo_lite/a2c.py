@@ -7,12 +7,13 @@ rollout.
 
 Key equations, per transition (s_t, a_t, r_t, s_{t+1}) of a rollout:
 
-* TD residual, bootstrapping on truncation only (Eq. A2C-1):
+* TD residual, bootstrapping where an episode was cut short only (Eq. A2C-1):
 
       delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t)
 
-  A terminal state has value 0; an episode cut off by the time limit (``truncated``) keeps
-  V(s_{t+1}) of its final observation. The end of a rollout that is not an episode end
+  A terminal state has value 0, and so has the end of a horizon that is part of the task
+  (``terminated_t`` is ``batch.task_end``: CartPole's 200 steps); an episode cut off by any
+  other time limit keeps V(s_{t+1}) of its final observation. The end of a rollout that is not an episode end
   bootstraps from V of the next observation too.
 * Advantages and value targets by GAE(lambda) (Schulman et al. 2016, Eq. 16; ``lam = 0`` gives
   the one-step TD target, ``lam = 1`` the n-step return of the original A2C), with the
@@ -129,8 +130,8 @@ def a2c_losses(policy: core.CategoricalPolicy, value_fn: nn.Module, batch: core.
     Implements Eqs. (A2C-1)-(A2C-3) of the module docstring. The value targets
     y_t = A_t + V(s_t) are built from V(s_{t+1}) evaluated under ``torch.no_grad`` and from a
     detached V(s_t), so they are constants: L_V's gradient is 2 mean_t (V(s_t) - y_t) grad V(s_t)
-    (semi-gradient TD). Bootstraps on truncation only and cuts at every episode end
-    (:func:`pppo_lite.core.gae`). Entries with ``batch.valid == False`` (autoreset steps) are
+    (semi-gradient TD). Bootstraps only where a time limit that is not the task's cut the
+    episode (``batch.task_end``) and cuts at every episode end (:func:`pppo_lite.core.gae`). Entries with ``batch.valid == False`` (autoreset steps) are
     left out of every mean.
 
     Parameters
@@ -152,7 +153,7 @@ def a2c_losses(policy: core.CategoricalPolicy, value_fn: nn.Module, batch: core.
     with torch.no_grad():                                                 # semi-gradient: V(s')
         next_obs = torch.as_tensor(batch.next_obs, dtype=torch.float32).reshape(T * N, -1)
         next_val = value_fn(next_obs).reshape(T, N).numpy()
-    adv, target = core.gae(batch.rew, val.detach().numpy(), next_val, batch.terminated,
+    adv, target = core.gae(batch.rew, val.detach().numpy(), next_val, batch.task_end,
                            batch.done, gamma, lam)                        # Eqs. (A2C-1), (A2C-2)
     mask = torch.as_tensor(batch.valid, dtype=torch.float32)
     n_valid = mask.sum().clamp_min(1.0)

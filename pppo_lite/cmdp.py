@@ -31,7 +31,11 @@ pppo_lite/CartPoleQuadrant-v0  1 unless x >= 0 and the pole angle phi >= 0      
 CartPoleLeft-v0 is the report's benchmark (Section 2 and Section 4); CartPoleQuadrant-v0 is the
 constraint of the report's first interim report (Appendix B, Figure 5, where d = 20 and d = 200
 were both used; pass ``cost_limit=200`` for the looser one). Both use CartPole-v0's dynamics and
-its 200-step limit.
+its 200-step limit, which is part of both tasks: the report's returns are sums over at most 200
+steps ("solved" at 175 of 200), so J[R] and J[C] are finite-horizon returns. Each registered
+task says so in :attr:`CMDPSpec.horizon_in_task`, and its env carries the horizon as
+``task_horizon`` (see :class:`ConstrainedEnv` and, for what the agents do with it, the
+glossary of :mod:`pppo_lite.core`).
 """
 from __future__ import annotations
 
@@ -123,6 +127,15 @@ def _check_gamma(gamma: float) -> float:
     return value
 
 
+def _check_horizon(horizon) -> int | None:
+    if horizon is None:
+        return None
+    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) \
+            or horizon < 1:
+        raise ValueError(f"task_horizon must be None or a positive integer, got {horizon!r}")
+    return int(horizon)
+
+
 # --------------------------------------------------------------------------------------------
 # The decorator
 # --------------------------------------------------------------------------------------------
@@ -159,6 +172,12 @@ class ConstrainedEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         C_max, the bound on the cost return J[C]; non-negative.
     gamma : float
         The discount factor gamma in (0, 1] used for both J[R] and J[C].
+    task_horizon : int, optional
+        The horizon H when the env's time limit is part of the task (a finite-horizon CMDP:
+        J[R] and J[C] sum over at most H steps, and the step that reaches H ends the task the way
+        a terminal state does). None (the default) when every time limit only cuts an episode
+        short, as a ``TimeLimit`` a user adds does: values are then bootstrapped at a truncation.
+        A truncation at any other step than H is always such a cut.
 
     ``step()`` returns Gymnasium's 5-tuple and adds the step's cost as ``info["cost"]`` (a float).
     It checks what it passes on: a non-finite reward, observation or cost, or a cost that is not
@@ -171,7 +190,7 @@ class ConstrainedEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """The spec of a registered id when the registry built this env (see :meth:`spec`)."""
 
     def __init__(self, env: gymnasium.Env, cost_fn: CostFn | None = None, cost_limit: float = 0.0,
-                 gamma: float = 1.0):
+                 gamma: float = 1.0, task_horizon: int | None = None):
         if not isinstance(env, gymnasium.Env):
             raise TypeError(
                 f"ConstrainedEnv decorates a gymnasium.Env, got {type(env).__name__}; "
@@ -182,11 +201,13 @@ class ConstrainedEnv(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         if cost_fn is None and type(self).cost is ConstrainedEnv.cost:
             raise TypeError("ConstrainedEnv needs a cost_fn, or a subclass that overrides cost()")
         gymnasium.utils.RecordConstructorArgs.__init__(
-            self, cost_fn=cost_fn, cost_limit=cost_limit, gamma=gamma, _disable_deepcopy=True)
+            self, cost_fn=cost_fn, cost_limit=cost_limit, gamma=gamma, task_horizon=task_horizon,
+            _disable_deepcopy=True)
         gymnasium.Wrapper.__init__(self, env)
         self.cost_fn = cost_fn
         self.cost_limit = _check_cost_limit(cost_limit)
         self.gamma = _check_gamma(gamma)
+        self.task_horizon = _check_horizon(task_horizon)
         self._obs = None
         self._steps = 0
 
@@ -248,13 +269,16 @@ class ConstrainedVectorEnv(VectorWrapper):
         over the first axis. The costs registered here work on one observation and on a batch.
     cost_limit, gamma : float
         C_max and gamma, as in :class:`ConstrainedEnv`.
+    task_horizon : int, optional
+        The horizon H when the time limit is part of the task, as in :class:`ConstrainedEnv`;
+        the collectors of :mod:`pppo_lite.core` read it.
 
     ``step()`` puts the array of costs in ``info["cost"]``. In ``NEXT_STEP`` autoreset mode the
     step after an episode's end only resets that sub-env (its reward is 0); its cost is 0 too.
     """
 
     def __init__(self, env: VectorEnv, cost_fn: Callable, cost_limit: float = 0.0,
-                 gamma: float = 1.0):
+                 gamma: float = 1.0, task_horizon: int | None = None):
         if not isinstance(env, VectorEnv):
             raise TypeError(f"ConstrainedVectorEnv decorates a gymnasium.vector.VectorEnv, "
                             f"got {type(env).__name__}")
@@ -267,6 +291,7 @@ class ConstrainedVectorEnv(VectorWrapper):
         self.cost_fn = cost_fn
         self.cost_limit = _check_cost_limit(cost_limit)
         self.gamma = _check_gamma(gamma)
+        self.task_horizon = _check_horizon(task_horizon)
         self._obs = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._steps = 0
@@ -460,16 +485,31 @@ def violation_rate(cost_returns: Sequence[float], cost_limit: float) -> float:
 # Registry
 # --------------------------------------------------------------------------------------------
 class CMDPSpec:
-    """The constants of one registered CMDP: base Gymnasium id, cost, C_max, gamma, horizon."""
+    """The constants of one registered CMDP: base Gymnasium id, cost, C_max, gamma, horizon, and
+    whether the horizon is part of the task.
+
+    ``horizon_in_task`` True: the time limit belongs to the task's definition (its returns are
+    sums over at most ``horizon`` steps), so the env reports ``task_horizon = horizon`` and no
+    value target bootstraps at that step. False: the limit only stops episodes the task would
+    let run on (Gymnasium's cap on a lander that hovers), and a truncation there bootstraps.
+    """
 
     def __init__(self, base_id: str, cost_fn: Callable, cost_limit: float, gamma: float,
-                 horizon: int, doc: str):
+                 horizon: int, doc: str, horizon_in_task: bool):
         self.base_id, self.cost_fn = base_id, cost_fn
         self.cost_limit, self.gamma, self.horizon, self.doc = cost_limit, gamma, horizon, doc
+        self.horizon_in_task = bool(horizon_in_task)
+
+    @property
+    def task_horizon(self) -> int | None:
+        """The horizon the env reports as ``task_horizon``: ``horizon`` if it is part of the
+        task, else None."""
+        return self.horizon if self.horizon_in_task else None
 
     def __repr__(self):
         return (f"CMDPSpec(base_id={self.base_id!r}, cost_limit={self.cost_limit}, "
-                f"gamma={self.gamma}, horizon={self.horizon})")
+                f"gamma={self.gamma}, horizon={self.horizon}, "
+                f"horizon_in_task={self.horizon_in_task})")
 
 
 _REGISTRY: dict[str, CMDPSpec] = {}
@@ -516,7 +556,7 @@ def _make_registered(env_id: str, cost_limit: float | None = None, gamma: float 
         base = gymnasium.make(spec.base_id, **kwargs)
     env = ConstrainedEnv(base, _ScalarCost(spec.cost_fn),
                          spec.cost_limit if cost_limit is None else cost_limit,
-                         spec.gamma if gamma is None else gamma)
+                         spec.gamma if gamma is None else gamma, spec.task_horizon)
     made_with = dict(kwargs)
     made_with.update({k: v for k, v in (("cost_limit", cost_limit), ("gamma", gamma))
                       if v is not None})
@@ -633,12 +673,16 @@ def _make_registered_vec(env_id: str, num_envs: int = 1, cost_limit: float | Non
         base.__class__ = LeanCartPoleVectorEnv   # same state, a leaner step (see the class)
     return ConstrainedVectorEnv(base, spec.cost_fn,
                                 spec.cost_limit if cost_limit is None else cost_limit,
-                                spec.gamma if gamma is None else gamma)
+                                spec.gamma if gamma is None else gamma, spec.task_horizon)
 
 
 def register(env_id: str, base_id: str, cost_fn: Callable, cost_limit: float, gamma: float,
-             horizon: int, doc: str = "") -> None:
+             horizon: int, doc: str = "", *, horizon_in_task: bool) -> None:
     """Register a CMDP under ``pppo_lite/<env_id>`` with Gymnasium (scalar and vector forms).
+
+    ``horizon_in_task`` must be given: whether the base id's time limit of ``horizon`` steps is
+    part of the task (see :class:`CMDPSpec`); there is no default because the answer comes
+    from the task's definition, not from the code.
 
     The entry points are module-level functions bound to the id with ``functools.partial``, so
     the envs and their specs pickle (spawned worker processes, ``copy.deepcopy``). The time
@@ -647,7 +691,7 @@ def register(env_id: str, base_id: str, cost_fn: Callable, cost_limit: float, ga
     """
     full = _full_id(env_id)
     _REGISTRY[full] = CMDPSpec(base_id, cost_fn, _check_cost_limit(cost_limit),
-                               _check_gamma(gamma), horizon, doc)
+                               _check_gamma(gamma), horizon, doc, horizon_in_task)
     if full not in gymnasium.registry:
         gymnasium.register(id=full, entry_point=functools.partial(_make_registered, full),
                            vector_entry_point=functools.partial(_make_registered_vec, full),
@@ -675,10 +719,12 @@ def make_vec(env_id: str, num_envs: int, **kwargs) -> ConstrainedVectorEnv:
 
 
 register("CartPoleLeft-v0", "CartPole-v0", cartpole_left_cost, cost_limit=100.0, gamma=1.0,
-         horizon=200, doc="cost 1 when the cart position x > 0; the report's benchmark (Sec. 2, 4)")
+         horizon=200, doc="cost 1 when the cart position x > 0; the report's benchmark (Sec. 2, 4)",
+         horizon_in_task=True)
 register("CartPoleQuadrant-v0", "CartPole-v0", cartpole_quadrant_cost, cost_limit=20.0,
          gamma=0.99, horizon=200,
-         doc="cost 1 unless x >= 0 and phi >= 0; the interim report's constraint (App. B)")
+         doc="cost 1 unless x >= 0 and phi >= 0; the interim report's constraint (App. B)",
+         horizon_in_task=True)
 
 
 # The benchmark suite (report Section 2): Circle and Gather on the numpy Point robot (and

@@ -15,8 +15,9 @@ Everything here is algorithm-agnostic; each algorithm file (``pg.py``, ``ppo.py`
   vector :class:`~pppo_lite.cmdp.ConstrainedVectorEnv`, keeping ``terminated`` and ``truncated``
   apart.
 * Advantages: :func:`discounted_cumsum`, :func:`reward_to_go` and :func:`gae` (GAE(lambda) for
-  any reward-like signal, so the safe chapters reuse it for costs). Bootstrapping happens on
-  truncation only, never across a terminal state or an episode boundary.
+  any reward-like signal, so the safe chapters reuse it for costs). Bootstrapping happens only
+  where an episode was cut short, never at the end of the task (``Batch.task_end``, see "Time
+  limits" below) nor across an episode boundary.
 * :class:`History`: per-iteration training figures, saved and loaded as JSON, written atomically.
 * :func:`budget`: the one run-budget helper; it reads ``PPPO_LITE_BUDGET`` (``"test"`` gives the
   short budget that ``tests/conftest.py`` asks for; anything else the full book budget).
@@ -32,6 +33,27 @@ frozen Config, ``env`` None (built from ``cfg.env_id``) or a vector env, ``progr
 everything from ``cfg.seed`` and returns a :class:`History` whose ``agent`` attribute holds the
 trained networks. Every row has the keys of :func:`episode_metrics` plus ``iteration``,
 ``env_steps``, ``episodes`` and ``wall_time``.
+
+Time limits: the end of the task or a cut
+------------------------------------------
+Gymnasium reports two kinds of episode end, and :class:`Batch` keeps both as they came:
+``terminated`` (the MDP's own end: the pole fell) and ``truncated`` (a time limit stopped the
+episode). A truncation is one of two things, and the env says which: when the time limit is
+part of the task (``task_horizon`` of :class:`~pppo_lite.cmdp.ConstrainedEnv`, from
+:attr:`pppo_lite.cmdp.CMDPSpec.horizon_in_task`; CartPoleLeft's and CartPoleQuadrant's 200
+steps, the Circle and Gather horizons), the step that reaches the horizon H ends the task: the
+finite-horizon CMDP's J[R] and J[C] sum over at most H steps and nothing follows, so a value
+target must not bootstrap there. Any other truncation, such as a ``TimeLimit`` a user adds, or
+Gymnasium's cap on a task that ends on its own, only cuts the episode short, and the value
+target bootstraps from V(s_{t+1}) (Pardo et al. 2018, "Time limits in reinforcement learning").
+The collectors mark the first kind in ``Batch.horizon_end``; ``Batch.task_end`` (terminated or
+horizon_end) is what every agent's targets use in place of ``terminated``: :func:`gae` for PG's
+successors (A2C, PPO, PPO-Lagrangian, CPO, PPPO), the TD target of DQN. Without this, a critic
+with gamma = 1 and no time input fits an infinite-horizon value (on CartPoleLeft, values of
+several hundred where no return exceeds 200) and the cost advantages of CPO and PPPO are not
+those of the J[C] their constraint measures. The critics still see the state only, not the
+remaining time (sDQN's do: :func:`pppo_lite.sdqn.features`), so near the horizon they average
+over the times a state is visited at; with GAE's lambda = 1 that costs variance only, not bias.
 
 Glossary: one name per concept in every Config
 -----------------------------------------------
@@ -408,9 +430,12 @@ class Batch:
     its episode in :func:`collect_episodes`, or the reset step of Gymnasium's NEXT_STEP
     autoreset in :class:`StepCollector`). ``next_obs[t, i]`` is the observation the step
     produced, the final one when the episode ended there, so a truncated step can bootstrap
-    from V(next_obs). ``ep_return``, ``ep_cost`` and ``ep_length`` list the undiscounted returns
-    and lengths of the episodes that finished in this batch; ``ep_disc_return`` and
-    ``ep_disc_cost`` are the discounted ones with the env's gamma (J[R] and J[C]).
+    from V(next_obs). ``horizon_end[t, i]`` is True where the step was truncated at the task's own
+    horizon (the env's ``task_horizon``; see "Time limits" in the module docstring), where no
+    value target bootstraps; ``terminated`` and ``truncated`` are Gymnasium's, unchanged.
+    ``ep_return``, ``ep_cost`` and ``ep_length`` list the undiscounted returns and lengths of the
+    episodes that finished in this batch; ``ep_disc_return`` and ``ep_disc_cost`` are the
+    discounted ones with the env's gamma (J[R] and J[C]).
     """
 
     obs: np.ndarray
@@ -427,11 +452,21 @@ class Batch:
     ep_disc_return: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ep_disc_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ep_length: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    horizon_end: np.ndarray | None = None
 
     @property
     def done(self) -> np.ndarray:
         """terminated or truncated, shape (T, N)."""
         return self.terminated | self.truncated
+
+    @property
+    def task_end(self) -> np.ndarray:
+        """terminated, or truncated at the task's own horizon, shape (T, N): the steps no value
+        target bootstraps past (pass it as :func:`gae`'s ``terminated``). A batch built without
+        ``horizon_end`` has only Gymnasium's ``terminated``."""
+        if self.horizon_end is None:
+            return self.terminated
+        return self.terminated | self.horizon_end
 
     @property
     def n_steps(self) -> int:
@@ -493,6 +528,7 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     """
     n = env.num_envs
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
+    horizon = cmdp.constraint_attr(env, "task_horizon")
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
     running = np.ones(n, dtype=bool)
     obs_l, act_l, logp_l, rew_l, cost_l, next_l, term_l, trunc_l, valid_l = ([] for _ in range(9))
@@ -512,11 +548,15 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     valid = np.stack(valid_l)
     rew = np.asarray(np.stack(rew_l), dtype=np.float64)
     cost = np.asarray(np.stack(cost_l), dtype=np.float64)
+    truncated = np.asarray(np.stack(trunc_l), dtype=bool) & valid
+    horizon_end = np.zeros_like(truncated)
+    if horizon is not None and len(truncated) >= horizon:   # every episode began at row 0
+        horizon_end[horizon - 1] = truncated[horizon - 1]
     batch = Batch(obs=np.stack(obs_l), act=np.stack([np.asarray(a) for a in act_l]),
                   logp=np.asarray(np.stack(logp_l), dtype=np.float64), rew=rew, cost=cost,
                   next_obs=np.stack(next_l),
                   terminated=np.asarray(np.stack(term_l), dtype=bool) & valid,
-                  truncated=np.asarray(np.stack(trunc_l), dtype=bool) & valid, valid=valid)
+                  truncated=truncated, valid=valid, horizon_end=horizon_end)
     # Every sub-env ran exactly one episode from t = 0: its statistics are column sums. The
     # episodes are listed in the order they finished (then by sub-env), as StepCollector does.
     length = valid.sum(0)
@@ -543,6 +583,7 @@ class StepCollector:
         self.obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
         self.autoreset = np.zeros(env.num_envs, dtype=bool)
         self.stats = _EpisodeStats(env.num_envs, float(cmdp.constraint_attr(env, "gamma", 1.0)))
+        self.horizon = cmdp.constraint_attr(env, "task_horizon")
         self.total_steps = 0
 
     def collect(self, act_fn: ActFn, n_steps: int) -> Batch:
@@ -555,10 +596,14 @@ class StepCollector:
             term = np.asarray(term, dtype=bool) & valid
             trunc = np.asarray(trunc, dtype=bool) & valid
             cost = np.asarray(_step_costs(info), dtype=np.float64)
+            # the step that reaches the task's horizon: the episode has had stats.length steps
+            at_horizon = (trunc & (self.stats.length + 1 == self.horizon) if self.horizon
+                          else np.zeros_like(trunc))
             rows.append(dict(obs=self.obs, act=np.asarray(act),
                              logp=np.asarray(logp, dtype=np.float64),
                              rew=np.asarray(rew, dtype=np.float64), cost=cost, next_obs=next_obs,
-                             terminated=term, truncated=trunc, valid=valid))
+                             terminated=term, truncated=trunc, valid=valid,
+                             horizon_end=at_horizon))
             self.stats.add(rows[-1]["rew"], cost, term | trunc, valid)
             self.autoreset = term | trunc
             self.obs = next_obs
@@ -610,9 +655,11 @@ def gae(rew: np.ndarray, val: np.ndarray, next_val: np.ndarray, terminated: np.n
     A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}, and value targets A_t + V(s_t).
 
     All arrays have shape (T, N) or (T,). ``next_val`` is V at the observation each step produced
-    (the final observation when the episode ended there), so a truncated step bootstraps from
-    V(s_{t+1}) while a terminated one does not; ``done`` (terminated or truncated) cuts the
-    recursion so nothing leaks across episode boundaries. The last step of a rollout that is not
+    (the final observation when the episode ended there), so a step cut short by a time limit
+    bootstraps from V(s_{t+1}) while a ``terminated`` one does not; the agents pass
+    ``Batch.task_end`` as ``terminated``, so the step that reaches a horizon that is part of the
+    task does not bootstrap either (module docstring, "Time limits"). ``done`` (terminated or
+    truncated) cuts the recursion so nothing leaks across episode boundaries. The last step of a rollout that is not
     done bootstraps from its ``next_val``. For costs, pass costs as ``rew`` and a cost critic.
     """
     rew = np.asarray(rew, dtype=np.float64)

@@ -564,7 +564,7 @@ def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_l
     """Return [(A^R, targets of V), (A^C, targets of V_C)], each (T, N), by
     :func:`pppo_lite.core.gae` with ``vals`` = (critic k, V at obs | next_obs, T, N). Fast
     drop-in: :func:`pppo_lite.fast.cpo.reward_and_cost_gae`."""
-    return [core.gae(signal, vals[k, 0], vals[k, 1], batch.terminated, batch.done, gamma, lam)
+    return [core.gae(signal, vals[k, 0], vals[k, 1], batch.task_end, batch.done, gamma, lam)
             for k, (signal, lam) in enumerate(((batch.rew, gae_lambda),
                                                (batch.cost, cost_gae_lambda)))]
 

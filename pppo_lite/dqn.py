@@ -16,9 +16,11 @@ Key equations. A Q-network Q_theta(s, a) is regressed on the one-step TD target 
 paper's hard copy. Actions are epsilon-greedy, epsilon falling linearly from ``eps_start`` to
 ``eps_end`` (:func:`linear_schedule`).
 
-Ends of episodes. ``terminated`` is the MDP's own end (the pole fell): there is nothing after
-it, so no bootstrap. A *truncated* step (the 200-step time limit) is not an end of the MDP, so
-it bootstraps from Q_theta-(s', .) at the final observation s' of the episode. Each stored
+Ends of episodes. ``terminated`` in (1) is the end of the task: the MDP's own end (the pole
+fell), or the step that reaches a horizon that is part of the task (CartPole's 200 steps;
+``Batch.task_end``, see "Time limits" in :mod:`pppo_lite.core`): nothing follows, so no
+bootstrap. A step truncated by any other time limit only cut the episode short, so it
+bootstraps from Q_theta-(s', .) at the final observation s' of the episode. Each stored
 transition carries its own s', so nothing is ever bootstrapped across an episode boundary; the
 reset steps of the vector env's NEXT_STEP autoreset are not transitions and never enter D.
 
@@ -129,8 +131,8 @@ def td_target(rew, next_q_target, terminated, gamma: float):
 
     ``next_q_target`` is the target network's value of the next state (max over a', the
     double-DQN pick, or an expectation under a policy, as sDQN uses). A terminated step does
-    not bootstrap; a truncated one does, so pass ``terminated`` (not ``terminated |
-    truncated``). Works on numpy arrays and torch tensors of one shape (B,).
+    not bootstrap; one that a time limit only cut short does, so pass ``Batch.task_end`` (not
+    ``terminated | truncated``). Works on numpy arrays and torch tensors of one shape (B,).
     """
     core.check_gamma("gamma", gamma)
     if np.shape(rew) != np.shape(next_q_target) or np.shape(rew) != np.shape(terminated):
@@ -207,7 +209,8 @@ class ReplayBuffer:
 
     Each row is one real transition (s, a, r, c, s', terminated, truncated): ``next_obs`` is the
     observation that step produced (the final one if the episode ended there), so a sample never
-    mixes two episodes. A subclass adds columns by extending ``FIELDS``.
+    mixes two episodes; :func:`store` fills ``terminated`` with ``Batch.task_end``, the flag of
+    Eq. (1). A subclass adds columns by extending ``FIELDS``.
     """
 
     FIELDS = ("obs", "act", "rew", "cost", "next_obs", "terminated", "truncated")
@@ -312,7 +315,7 @@ def store(buffer: ReplayBuffer, b: core.Batch) -> None:
     """Put the real transitions of a one-step Batch into the buffer (reset steps left out)."""
     v = b.valid[0]
     buffer.add(b.obs[0][v], b.act[0][v], b.rew[0][v], b.cost[0][v], b.next_obs[0][v],
-               b.terminated[0][v], b.truncated[0][v])
+               b.task_end[0][v], b.truncated[0][v])
 
 
 def update_q(agent: DQNAgent, cfg: DQNConfig, rng: np.random.Generator,

@@ -206,9 +206,9 @@ def train(cfg: LagrangianConfig, env=None, *, progress: bool = False, callback=N
         batch = core.collect_episodes(env, act_fn, rng)
         done = batch.done
         adv_r, ret_r = core.gae(batch.rew, _values(v_rew, batch.obs), _values(v_rew, batch.next_obs),
-                                batch.terminated, done, gamma, cfg.gae_lambda)
+                                batch.task_end, done, gamma, cfg.gae_lambda)
         adv_c, ret_c = core.gae(batch.cost, _values(v_cost, batch.obs),
-                                _values(v_cost, batch.next_obs), batch.terminated, done, gamma,
+                                _values(v_cost, batch.next_obs), batch.task_end, done, gamma,
                                 cfg.gae_lambda)
         cost_return = float(np.mean(batch.ep_disc_cost)) if len(batch.ep_disc_cost) else np.nan
         lagrange_mult = lagrange_step(lagrange_mult, cost_return, cost_limit, cfg.lagrange_lr)

@@ -289,14 +289,15 @@ def advantages(agent: ActorCritic, batch: core.Batch, gamma: float, lam: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return (adv, ret, val), each (T, N): GAE(lambda) advantages, value targets and V_k(s_t).
 
-    One batched critic pass over the obs and next_obs of the whole batch; bootstrapping on
-    truncation only and never across episode ends (:func:`pppo_lite.core.gae`).
+    One batched critic pass over the obs and next_obs of the whole batch; bootstrapping only
+    where a time limit that is not the task's cut an episode (``batch.task_end``), never
+    across episode ends (:func:`pppo_lite.core.gae`).
     """
     T, N = batch.rew.shape
     both = np.concatenate([batch.obs.reshape(T * N, -1), batch.next_obs.reshape(T * N, -1)])
     v = agent.value(torch.as_tensor(both, dtype=torch.float32)).numpy().astype(np.float64)
     val, next_val = v[:T * N].reshape(T, N), v[T * N:].reshape(T, N)
-    adv, ret = core.gae(batch.rew, val, next_val, batch.terminated, batch.done, gamma, lam)
+    adv, ret = core.gae(batch.rew, val, next_val, batch.task_end, batch.done, gamma, lam)
     return adv, ret, val
 
 

@@ -384,9 +384,9 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()
-    adv, ret = gae(batch.rew, v, nv, batch.terminated, batch.done, m, gamma, cfg.gae_lambda)
+    adv, ret = gae(batch.rew, v, nv, batch.task_end, batch.done, m, gamma, cfg.gae_lambda)
     if cfg.cost_adv == "gae":
-        cadv, cret = gae(batch.cost, vc, nvc, batch.terminated, batch.done, m, gamma,
+        cadv, cret = gae(batch.cost, vc, nvc, batch.task_end, batch.done, m, gamma,
                          cfg.cost_gae_lambda)
     else:                          # cost-to-go: the episodes are whole, nothing is cut off
         cadv = core.reward_to_go(np.where(m, batch.cost, 0.0), batch.done | ~m, gamma)

@@ -22,6 +22,9 @@ AcrobotSpeedLimit-v0            1[|d theta_1/dt| > 3.5 rad/s]   20     1.0    50
 MountainCarCliff-v0             1[position < -1.1]              5      1.0    200      3
 ==============================  ==============================  =====  =====  =======  =======
 
+The horizon is part of the Circle and Gather tasks and only a cap on the classic ones (see
+:data:`HORIZON_IN_TASK`, and :class:`pppo_lite.cmdp.CMDPSpec` for what follows from it).
+
 Rewards: Circle R = (-y v_x + x v_y) / (1 + | ||(x, y)|| - d |) with d = 15 (Point) or 10 (Ant,
 Humanoid); Gather R = 10 per apple - 1 per bomb; the classic tasks keep Gymnasium's rewards.
 
@@ -61,7 +64,8 @@ from pppo_lite.envs.point import (CIRCLE_DEFAULTS, DISCRETE_ACTIONS, GATHER_DEFA
                                   PointGatherVectorEnv, circle_cost, circle_reward)
 
 __all__ = ["PointCircleEnv", "PointCircleVectorEnv", "PointGatherEnv", "PointGatherVectorEnv",
-           "circle_reward", "circle_cost", "info_cost", "SUITE", "register_suite",
+           "circle_reward", "circle_cost", "info_cost", "SUITE", "HORIZON_IN_TASK",
+           "register_suite",
            "CIRCLE_DEFAULTS", "GATHER_DEFAULTS", "DISCRETE_ACTIONS"]
 
 
@@ -117,6 +121,20 @@ SUITE = [
 ]
 
 
+# Whether each task's time limit is part of the task (cmdp.CMDPSpec.horizon_in_task), decided
+# from what defines the task. Circle and Gather: yes, the CPO paper's experiments are
+# fixed-length trajectories of these horizons (rllab's max_path_length, over which the paper's
+# returns and its cost constraint are summed). LunarLander, Acrobot and MountainCar: no, each
+# task ends on its own (a landing or crash, the tip over the line, the flag) and Gymnasium's
+# TimeLimit only stops an episode that has not ended yet, so a truncation there bootstraps
+# (Pardo et al. 2018, "Time limits in reinforcement learning").
+HORIZON_IN_TASK = {
+    "PointCircle-v0": True, "PointCircleDiscrete-v0": True, "PointGather-v0": True,
+    "PointGatherDiscrete-v0": True, "AntCircle-v0": True, "HumanoidCircle-v0": True,
+    "LunarLanderCorridor-v0": False, "AcrobotSpeedLimit-v0": False, "MountainCarCliff-v0": False,
+}
+
+
 def base_id(env_id: str) -> str:
     """Return the Gymnasium id of the unconstrained task under ``env_id``."""
     name = env_id.split("/")[-1]
@@ -136,4 +154,4 @@ def register_suite(register) -> None:
             gymnasium.register(id=base, entry_point=entry, vector_entry_point=vector_entry,
                                kwargs=dict(kwargs), disable_env_checker=True)
         register(env_id, base, cost_fn, cost_limit=cost_limit, gamma=gamma, horizon=horizon,
-                 doc=doc)
+                 doc=doc, horizon_in_task=HORIZON_IN_TASK[env_id])

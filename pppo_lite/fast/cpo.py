@@ -307,7 +307,7 @@ def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_l
         return reference(batch, vals, gamma, gae_lambda, cost_gae_lambda)
     cat = lambda a, b: np.concatenate([a, b], axis=1)  # noqa: E731  (reward | cost)
     adv, ret = core.gae(cat(batch.rew, batch.cost), cat(vals[0, 0], vals[1, 0]),
-                        cat(vals[0, 1], vals[1, 1]), cat(batch.terminated, batch.terminated),
+                        cat(vals[0, 1], vals[1, 1]), cat(batch.task_end, batch.task_end),
                         cat(batch.done, batch.done), gamma, gae_lambda)
     n_env = batch.rew.shape[1]
     return [(adv[:, :n_env], ret[:, :n_env]), (adv[:, n_env:], ret[:, n_env:])]
