@@ -166,7 +166,10 @@ def test_collect_episodes_runs_each_sub_env_for_one_whole_episode():
     assert math.isclose(b.ep_return.sum(), b.flat("rew").sum())
     assert math.isclose(b.ep_cost.sum(), b.flat("cost").sum())
     np.testing.assert_array_equal(b.flat("cost"), (b.flat("next_obs")[:, 0] > 0).astype(float))
-    assert b.ep_length.max() <= 200
+    # random episodes fall long before the 200-step horizon: every end is a termination, none
+    # is marked as the task's horizon (a mark at any other step than 200 would be a bug)
+    assert b.terminated.sum() == 5 and not b.truncated.any() and not b.horizon_end.any()
+    np.testing.assert_array_equal(b.task_end, b.terminated)
 
 
 def test_collect_episodes_is_deterministic():
