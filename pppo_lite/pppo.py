@@ -97,6 +97,10 @@ class PPPOConfig:
     """Standardise the reward advantages (never the cost ones: g_C stays on the scale of J[C])."""
     cost_limit: float | None = None
     """C_max; None takes the environment's (100 on CartPoleLeft-v0)."""
+    critic_time: bool = False
+    """The value heads also read the remaining time 1 - t/H, H the task's horizon (the env's
+    ``task_horizon``; ignored without one), so they can represent the finite-horizon value, as
+    sDQN's critics do."""
 
     # ---- Extensions, not in Algorithm 1 (off in REPORT_PRESET) -------------------------------
     projection: str = "l2"
@@ -284,15 +288,17 @@ class PPPOAgent(nn.Module):
 
     def __init__(self, obs_dim: int, n_actions: int, hidden_sizes=(10, 10),
                  generator: torch.Generator | None = None, continuous: bool = False,
-                 log_std_init: float = -0.5):
+                 log_std_init: float = -0.5, horizon: int | None = None):
         super().__init__()
         shared, head = hidden_sizes
         lin = nn.Linear(obs_dim, shared)
         core.init_linear(lin, "lecun_normal", generator)
         self.shared = nn.Sequential(lin, nn.Sigmoid())
         self.pi_head = core.mlp([shared, head, n_actions], "sigmoid", "lecun_normal", generator)
-        self.v_head = core.mlp([shared, head, 1], "sigmoid", "lecun_normal", generator)
-        self.vc_head = core.mlp([shared, head, 1], "sigmoid", "lecun_normal", generator)
+        self.horizon = horizon          # set: the value heads also read 1 - t/H
+        n_in = shared + (horizon is not None)
+        self.v_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
+        self.vc_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
         net = nn.Sequential(self.shared, self.pi_head)
         self.continuous = bool(continuous)
         self.policy = (core.GaussianPolicy(net, n_actions, log_std_init) if self.continuous
@@ -306,10 +312,19 @@ class PPPOAgent(nn.Module):
         """phi: the reward and cost value heads."""
         return list(self.v_head.parameters()) + list(self.vc_head.parameters())
 
-    def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient."""
-        feat = self.shared(obs).detach()
+    def values(self, obs: torch.Tensor, time_left: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient
+        (and the remaining time 1 - t/H, shape (B,), when the agent has a horizon)."""
+        feat = self.critic_features(obs, time_left)
         return self.v_head(feat).squeeze(-1), self.vc_head(feat).squeeze(-1)
+
+    def critic_features(self, obs: torch.Tensor, time_left: torch.Tensor | None = None):
+        """The value heads' input: the shared features, detached, and 1 - t/H if timed."""
+        feat = self.shared(obs).detach()
+        if self.horizon is None:
+            return feat
+        return torch.cat([feat, time_left.reshape(-1, 1).to(feat.dtype)], 1)
 
     def log_prob_and_dist(self, obs: torch.Tensor, act: torch.Tensor):
         """Return (log pi(a|s), (B,); the distribution: log pi(.|s), (B, n_actions), or
@@ -333,10 +348,11 @@ def make_agent(env, cfg: PPPOConfig, generator: torch.Generator) -> PPPOAgent:
     actions, Gaussian for a 1-d ``Box`` (other spaces: a TypeError from :func:`core.is_discrete`)."""
     obs_dim = int(np.prod(env.single_observation_space.shape))
     space = env.single_action_space
+    horizon = cmdp.constraint_attr(env, "task_horizon") if cfg.critic_time else None
     if core.is_discrete(space):
-        return PPPOAgent(obs_dim, int(space.n), cfg.hidden_sizes, generator)
+        return PPPOAgent(obs_dim, int(space.n), cfg.hidden_sizes, generator, horizon=horizon)
     return PPPOAgent(obs_dim, int(space.shape[0]), cfg.hidden_sizes, generator,
-                     continuous=True, log_std_init=cfg.log_std_init)
+                     continuous=True, log_std_init=cfg.log_std_init, horizon=horizon)
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,6 +374,7 @@ class BatchTensors:
     cost_return: float       # J[C]: mean discounted per-episode cost
     cost_return_se: float    # its standard error, std(episode cost returns) / sqrt(N)
     reward_return: float     # J[R]
+    time_left: torch.Tensor | None = None   # (B,) 1 - t/H where the critics read it
 
 
 def episode_advantages(rew, val, next_val, terminated, done, valid, gamma: float, lam: float):
@@ -379,8 +396,11 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     m, n = batch.valid, int(batch.valid.sum())
     f32 = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
     obs = f32(batch.obs[m])
+    t = np.broadcast_to(np.arange(len(m))[:, None], m.shape)[m]      # each column from t = 0
+    time_left = None if agent.horizon is None else f32(1.0 - t / agent.horizon)
     with torch.no_grad():          # one pass over the states and their successors
-        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]))
+        both = None if time_left is None else torch.cat([time_left, time_left - 1 / agent.horizon])
+        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]), both)
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()
@@ -402,7 +422,7 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
                         ret=f32(ret[m]), cost_adv=f32(cadv[m]), cost_ret=f32(cret[m]),
                         discount=f32(discount[m]), n_episodes=len(ep_cost),
                         cost_return=float(np.mean(ep_cost)), cost_return_se=se,
-                        reward_return=float(np.mean(batch.ep_disc_return)))
+                        reward_return=float(np.mean(batch.ep_disc_return)), time_left=time_left)
 
 
 # --------------------------------------------------------------------------------------------
@@ -462,7 +482,7 @@ def fit_critics(agent: PPPOAgent, value_opt, data: BatchTensors, cfg: PPPOConfig
     GAE); the shared layer stays put. Returns the last loss."""
     loss = torch.tensor(math.nan)
     for _ in range(cfg.value_iters):
-        v, vc = agent.values(data.obs)
+        v, vc = agent.values(data.obs, data.time_left)
         loss = ((v - data.ret) ** 2).mean()
         if cfg.cost_adv == "gae":
             loss = loss + ((vc - data.cost_ret) ** 2).mean()

@@ -147,7 +147,7 @@ def chain_estimates(estimator: str, task_horizon, fast: bool):
     rng = np.random.default_rng(1)
     if estimator == "pppo":
         agent = pppo.PPPOAgent(2, 2, (4, 4), gen)
-        agent.values = lambda obs: (obs @ V_R, obs @ V_C)       # the critics, held fixed
+        agent.values = lambda obs, time_left=None: (obs @ V_R, obs @ V_C)   # critics held fixed
         policy, params = agent.policy, agent.policy_parameters()
         cfg = pppo.PPPOConfig(gae_lambda=1.0, cost_gae_lambda=1.0, fast=fast)
     else:
@@ -307,3 +307,21 @@ def test_a_batch_without_horizon_marks_uses_terminated():
     term = np.array([[False], [True]])
     b = core.Batch(z, z, z, z, z, z, term, ~term, np.ones((2, 1), dtype=bool))
     assert np.array_equal(b.task_end, term)
+
+
+def test_pppo_time_aware_critics_read_the_remaining_time():
+    """``critic_time=True``: the value heads take 1 - t/H as one more input (the shared features
+    are 10 wide, the heads' first layer 11), the fast numpy fit and the reference agree, and
+    V at the same state differs between t = 0 and t = H - 1 once fitted (the input is used)."""
+    import dataclasses
+    cfg = pppo.PPPOConfig(iterations=6, episodes_per_batch=6, seed=2, critic_time=True)
+    h = pppo.train(cfg)
+    ref = pppo.train(dataclasses.replace(cfg, fast=False))
+    np.testing.assert_allclose(h["return"], ref["return"])
+    agent = h.agent
+    assert agent.horizon == 200 and agent.v_head[0].in_features == 11
+    obs = torch.zeros(2, 4)
+    with torch.no_grad():
+        v, _ = agent.values(obs, torch.tensor([1.0, 1.0 / 200]))
+    assert abs(float(v[0] - v[1])) > 1e-3
+    assert pppo.train(dataclasses.replace(cfg, critic_time=False)).agent.horizon is None

@@ -150,6 +150,8 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
     """``cfg.value_iters`` gradient steps on the value heads' squared error, with numpy
     gradients, on the shared features at the new theta; returns the last loss."""
     feat = numpy_forward(agent.shared, data.obs.numpy())
+    if agent.horizon is not None:            # the remaining time, as PPPOAgent.critic_features
+        feat = np.concatenate([feat, data.time_left.numpy()[:, None].astype(feat.dtype)], 1)
     heads = [(agent.v_head, data.ret.numpy())]
     if cfg.cost_adv == "gae":
         heads.append((agent.vc_head, data.cost_ret.numpy()))
