@@ -13,8 +13,8 @@ Key equations, per transition (s_t, a_t, r_t, s_{t+1}) of a rollout:
 
   A terminal state has value 0, and so has the end of a horizon that is part of the task
   (``terminated_t`` is ``batch.task_end``: CartPole's 200 steps); an episode cut off by any
-  other time limit keeps V(s_{t+1}) of its final observation. The end of a rollout that is not an episode end
-  bootstraps from V of the next observation too.
+  other time limit keeps V(s_{t+1}) of its final observation. The end of a rollout that is
+  not an episode end bootstraps from V of the next observation too.
 * Advantages and value targets by GAE(lambda) (Schulman et al. 2016, Eq. 16; ``lam = 0`` gives
   the one-step TD target, ``lam = 1`` the n-step return of the original A2C), with the
   recursion cut at every episode end so nothing leaks across episodes (Eq. A2C-2):
@@ -131,8 +131,8 @@ def a2c_losses(policy: core.CategoricalPolicy, value_fn: nn.Module, batch: core.
     y_t = A_t + V(s_t) are built from V(s_{t+1}) evaluated under ``torch.no_grad`` and from a
     detached V(s_t), so they are constants: L_V's gradient is 2 mean_t (V(s_t) - y_t) grad V(s_t)
     (semi-gradient TD). Bootstraps only where a time limit that is not the task's cut the
-    episode (``batch.task_end``) and cuts at every episode end (:func:`pppo_lite.core.gae`). Entries with ``batch.valid == False`` (autoreset steps) are
-    left out of every mean.
+    episode (``batch.task_end``) and cuts at every episode end (:func:`pppo_lite.core.gae`).
+    Entries with ``batch.valid == False`` (autoreset steps) are left out of every mean.
 
     Parameters
     ----------
