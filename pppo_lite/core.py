@@ -660,7 +660,8 @@ def gae(rew: np.ndarray, val: np.ndarray, next_val: np.ndarray, terminated: np.n
     ``Batch.task_end`` as ``terminated``, so the step that reaches a horizon that is part of the
     task does not bootstrap either (module docstring, "Time limits"). ``done`` (terminated or
     truncated) cuts the recursion so nothing leaks across episode boundaries. The last step of
-    a rollout that is not done bootstraps from its ``next_val``. For costs, pass costs as ``rew`` and a cost critic.
+    a rollout that is not done bootstraps from its ``next_val``. For costs, pass costs as
+    ``rew`` and a cost critic.
     """
     rew = np.asarray(rew, dtype=np.float64)
     shapes = {np.shape(a) for a in (rew, val, next_val, terminated, done)}
