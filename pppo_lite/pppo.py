@@ -33,7 +33,8 @@ moves pi_theta after the projection has placed it.
 
 Extensions, not in Algorithm 1 (all off in :data:`REPORT_PRESET`), change only the projection's
 target, or shrink a step towards theta_k: the KL-metric projection (PCPO, Yang et al. 2020), a
-margin below C_max, a trust region, a step cap, an entropy bonus, learning-rate annealing.
+margin below C_max, a trust region, a step cap, an entropy bonus, learning-rate annealing; and
+one changes what the value heads see: the remaining time of the task's horizon.
 :data:`TUNED_PRESET` is Algorithm 1 plus the extensions in :data:`TUNED_EXTENSIONS`.
 """
 from __future__ import annotations
@@ -97,10 +98,6 @@ class PPPOConfig:
     """Standardise the reward advantages (never the cost ones: g_C stays on the scale of J[C])."""
     cost_limit: float | None = None
     """C_max; None takes the environment's (100 on CartPoleLeft-v0)."""
-    critic_time: bool = False
-    """The value heads also read the remaining time 1 - t/H, H the task's horizon (the env's
-    ``task_horizon``; ignored without one), so they can represent the finite-horizon value, as
-    sDQN's critics do."""
 
     # ---- Extensions, not in Algorithm 1 (off in REPORT_PRESET) -------------------------------
     projection: str = "l2"
@@ -125,6 +122,10 @@ class PPPOConfig:
     """c_2: entropy bonus of the PPO-clip steps (Schulman et al. 2017, Eq. 9). Typical 0-0.01."""
     anneal_lr: bool = False
     """Decay gamma_p linearly to 0 over the iterations, so that late steps are small."""
+    critic_time: bool = False
+    """The value heads also read the remaining time 1 - t/H, H the task's horizon (the env's
+    ``task_horizon``; ignored without one), so they can represent the finite-horizon value, as
+    sDQN's critics do."""
 
     # ---- Implementation ---------------------------------------------------------------------
     log_std_init: float = -0.5
@@ -163,11 +164,13 @@ REPORT_PRESET = PPPOConfig()
 #: The extensions of :data:`TUNED_PRESET`, each against a failure of Algorithm 1 at 5 episodes
 #: per batch: a margin of 10% of C_max plus 2.33 pooled standard errors (a batch of the projected
 #: policy then stays under C_max with probability about 99%, the report's "solved" criterion), a
-#: trust region and a step cap (the first-order model of Eq. (P1) only holds near pi_k), and
-#: annealing (small late steps keep a solved policy solved). ``benchmarks/NOTES_pppo.md`` has
-#: the measurements behind them.
+#: trust region and a step cap (the first-order model of Eq. (P1) only holds near pi_k),
+#: annealing (small late steps keep a solved policy solved), and value heads that read the
+#: remaining time (with gamma = 1 and a horizon that ends the task, the value of a state depends
+#: on how many steps are left). ``benchmarks/NOTES_pppo.md`` and ``benchmarks/NOTES_fidelity.md``
+#: have the measurements behind them.
 TUNED_EXTENSIONS = dict(cost_margin=0.1, cost_margin_se=2.33, cost_se_window=5, max_kl=0.02,
-                        max_step=0.5, anneal_lr=True)
+                        max_step=0.5, anneal_lr=True, critic_time=True)
 #: Algorithm 1 plus :data:`TUNED_EXTENSIONS`, with 60 episodes per batch (J[C] and g_C are then
 #: estimated well enough for a margin of a few standard errors to leave room under C_max) and
 #: larger steps (gamma_p = gamma_s = 0.01, 400 iterations).
