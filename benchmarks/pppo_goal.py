@@ -26,7 +26,9 @@ episodes per batch, ``--set episodes_per_batch=5 cost_margin=30.0 fallback_lr=0.
 8. Median time to first solve 3.3-3.5 s over three runs on seeds 0-4 (2.2 s with 20 episodes).
 What fails with 60 episodes: violating batches (1.5-4% of the iterations of 3 of the 60 seeds),
 two seeds that settle at a return of about 106 and a cost of 70-75, just under the projection's
-target, and one that never reaches a return of 175.
+target, and one that never reaches a return of 175. (Those numbers were measured while the
+critics bootstrapped at the 200-step horizon; ``benchmarks/NOTES_fidelity.md`` has the
+re-measurement on seeds 0-4 and 100-119 after the horizon was made the end of the task.)
 """
 import argparse
 import ast
