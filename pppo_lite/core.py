@@ -48,9 +48,9 @@ Gymnasium's cap on a task that ends on its own, only cuts the episode short, and
 target bootstraps from V(s_{t+1}) (Pardo et al. 2018, "Time limits in reinforcement learning").
 The collectors mark the first kind in ``Batch.horizon_end``; ``Batch.task_end`` (terminated or
 horizon_end) is what every agent's targets use in place of ``terminated``: :func:`gae` for PG's
-successors (A2C, PPO, PPO-Lagrangian, CPO, PPPO), the TD target of DQN. Without this, a critic
-with gamma = 1 and no time input fits an infinite-horizon value (on CartPoleLeft, values of
-several hundred where no return exceeds 200) and the cost advantages of CPO and PPPO are not
+successors (A2C, PPO, PPO-Lagrangian, CPO, PPPO), the TD target of DQN. Bootstrapping at the
+horizon instead would make a critic with gamma = 1 chase an infinite-horizon value (unbounded on
+CartPoleLeft, where no return exceeds 200), and the cost advantages of CPO and PPPO would not be
 those of the J[C] their constraint measures. The critics still see the state only, not the
 remaining time (sDQN's do: :func:`pppo_lite.sdqn.features`), so near the horizon they average
 over the times a state is visited at; with GAE's lambda = 1 that costs variance only, not bias.
