@@ -51,9 +51,10 @@ horizon_end) is what every agent's targets use in place of ``terminated``: :func
 successors (A2C, PPO, PPO-Lagrangian, CPO, PPPO), the TD target of DQN. Bootstrapping at the
 horizon instead would make a critic with gamma = 1 chase an infinite-horizon value (unbounded on
 CartPoleLeft, where no return exceeds 200), and the cost advantages of CPO and PPPO would not be
-those of the J[C] their constraint measures. The critics still see the state only, not the
-remaining time (sDQN's do: :func:`pppo_lite.sdqn.features`), so near the horizon they average
-over the times a state is visited at; with GAE's lambda = 1 that costs variance only, not bias.
+those of the J[C] their constraint measures. Most critics still see the state only, not the
+remaining time (sDQN's do, :func:`pppo_lite.sdqn.features`, and PPPO's with ``critic_time``), so
+they average over the times a state is visited at; with GAE's lambda = 1 that costs variance
+only, not bias.
 
 Glossary: one name per concept in every Config
 -----------------------------------------------
