@@ -33,7 +33,8 @@ moves pi_theta after the projection has placed it.
 
 Extensions, not in Algorithm 1 (all off in :data:`REPORT_PRESET`), change only the projection's
 target, or shrink a step towards theta_k: the KL-metric projection (PCPO, Yang et al. 2020), a
-margin below C_max, a trust region, a step cap, an entropy bonus, learning-rate annealing.
+margin below C_max, a trust region, a step cap, an entropy bonus, learning-rate annealing; and
+one changes what the value heads see: the remaining time of the task's horizon.
 :data:`TUNED_PRESET` is Algorithm 1 plus the extensions in :data:`TUNED_EXTENSIONS`.
 """
 from __future__ import annotations
@@ -120,6 +121,10 @@ class PPPOConfig:
     """c_2, entropy bonus of the PPO-clip steps (Schulman et al. 2017, Eq. 9); typical 0-0.01."""
     anneal_lr: bool = False
     """Decay gamma_p linearly to 0 over the iterations, so that late steps are small."""
+    critic_time: bool = False
+    """The value heads also read the remaining time 1 - t/H, H the task's horizon (the env's
+    ``task_horizon``; ignored without one), so they can represent the finite-horizon value, as
+    sDQN's critics do."""
 
     # ---- Implementation ---------------------------------------------------------------------
     log_std_init: float = -0.5
@@ -157,11 +162,13 @@ REPORT_PRESET = PPPOConfig()
 #: The extensions of :data:`TUNED_PRESET`, each against a failure of Algorithm 1 at 5 episodes
 #: per batch: a margin of 10% of C_max plus 2.33 pooled standard errors (a batch of the projected
 #: policy then stays under C_max with probability about 99%, the report's "solved" criterion), a
-#: trust region and a step cap (the first-order model of Eq. (P1) only holds near pi_k), and
-#: annealing (small late steps keep a solved policy solved). ``benchmarks/NOTES_pppo.md`` has
-#: the measurements behind them.
+#: trust region and a step cap (the first-order model of Eq. (P1) only holds near pi_k),
+#: annealing (small late steps keep a solved policy solved), and value heads that read the
+#: remaining time (with gamma = 1 and a horizon that ends the task, the value of a state depends
+#: on how many steps are left). ``benchmarks/NOTES_pppo.md`` and ``benchmarks/NOTES_fidelity.md``
+#: have the measurements behind them.
 TUNED_EXTENSIONS = dict(cost_margin=0.1, cost_margin_se=2.33, cost_se_window=5, max_kl=0.02,
-                        max_step=0.5, anneal_lr=True)
+                        max_step=0.5, anneal_lr=True, critic_time=True)
 #: Algorithm 1 plus :data:`TUNED_EXTENSIONS`, with 60 episodes per batch (J[C] and g_C are then
 #: estimated well enough for a margin of a few standard errors to leave room under C_max) and
 #: larger steps (gamma_p = gamma_s = 0.01, 400 iterations).
@@ -263,15 +270,17 @@ class PPPOAgent(nn.Module):
 
     def __init__(self, obs_dim: int, n_actions: int, hidden_sizes=(10, 10),
                  generator: torch.Generator | None = None, continuous: bool = False,
-                 log_std_init: float = -0.5):
+                 log_std_init: float = -0.5, horizon: int | None = None):
         super().__init__()
         shared, head = hidden_sizes
         lin = nn.Linear(obs_dim, shared)
         core.init_linear(lin, "lecun_normal", generator)
         self.shared = nn.Sequential(lin, nn.Sigmoid())
         self.pi_head = core.mlp([shared, head, n_actions], "sigmoid", "lecun_normal", generator)
-        self.v_head = core.mlp([shared, head, 1], "sigmoid", "lecun_normal", generator)
-        self.vc_head = core.mlp([shared, head, 1], "sigmoid", "lecun_normal", generator)
+        self.horizon = horizon          # set: the value heads also read 1 - t/H
+        n_in = shared + (horizon is not None)
+        self.v_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
+        self.vc_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
         net = nn.Sequential(self.shared, self.pi_head)
         self.continuous = bool(continuous)
         self.policy = (core.GaussianPolicy(net, n_actions, log_std_init) if self.continuous
@@ -285,10 +294,19 @@ class PPPOAgent(nn.Module):
         """phi: the reward and cost value heads."""
         return list(self.v_head.parameters()) + list(self.vc_head.parameters())
 
-    def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient."""
-        feat = self.shared(obs).detach()
+    def values(self, obs: torch.Tensor, time_left: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient
+        (and the remaining time 1 - t/H, shape (B,), when the agent has a horizon)."""
+        feat = self.critic_features(obs, time_left)
         return self.v_head(feat).squeeze(-1), self.vc_head(feat).squeeze(-1)
+
+    def critic_features(self, obs: torch.Tensor, time_left: torch.Tensor | None = None):
+        """The value heads' input: the shared features, detached, and 1 - t/H if timed."""
+        feat = self.shared(obs).detach()
+        if self.horizon is None:
+            return feat
+        return torch.cat([feat, time_left.reshape(-1, 1).to(feat.dtype)], 1)
 
     def log_prob_and_dist(self, obs: torch.Tensor, act: torch.Tensor):
         """Return (log pi(a|s), (B,); the distribution: log pi(.|s), (B, n_actions), or
@@ -305,10 +323,11 @@ def make_agent(env, cfg: PPPOConfig, generator: torch.Generator) -> PPPOAgent:
     actions, Gaussian for a 1-d ``Box`` (other spaces: a TypeError from :func:`core.is_discrete`)."""
     obs_dim = int(np.prod(env.single_observation_space.shape))
     space = env.single_action_space
+    horizon = cmdp.constraint_attr(env, "task_horizon") if cfg.critic_time else None
     if core.is_discrete(space):
-        return PPPOAgent(obs_dim, int(space.n), cfg.hidden_sizes, generator)
+        return PPPOAgent(obs_dim, int(space.n), cfg.hidden_sizes, generator, horizon=horizon)
     return PPPOAgent(obs_dim, int(space.shape[0]), cfg.hidden_sizes, generator,
-                     continuous=True, log_std_init=cfg.log_std_init)
+                     continuous=True, log_std_init=cfg.log_std_init, horizon=horizon)
 
 
 # --------------------------------------------------------------------------------------------
@@ -330,6 +349,7 @@ class BatchTensors:
     cost_return: float       # J[C]: mean discounted per-episode cost
     cost_return_se: float    # its standard error, std(episode cost returns) / sqrt(N)
     reward_return: float     # J[R]
+    time_left: torch.Tensor | None = None   # (B,) 1 - t/H where the critics read it
 
 
 def episode_advantages(rew, val, next_val, terminated, done, valid, gamma: float, lam: float):
@@ -351,14 +371,17 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     m, n = batch.valid, int(batch.valid.sum())
     f32 = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
     obs = f32(batch.obs[m])
+    t = np.broadcast_to(np.arange(len(m))[:, None], m.shape)[m]      # each column from t = 0
+    time_left = None if agent.horizon is None else f32(1.0 - t / agent.horizon)
     with torch.no_grad():          # one pass over the states and their successors
-        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]))
+        both = None if time_left is None else torch.cat([time_left, time_left - 1 / agent.horizon])
+        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]), both)
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()
-    adv, ret = gae(batch.rew, v, nv, batch.terminated, batch.done, m, gamma, cfg.gae_lambda)
+    adv, ret = gae(batch.rew, v, nv, batch.task_end, batch.done, m, gamma, cfg.gae_lambda)
     if cfg.cost_adv == "gae":
-        cadv, cret = gae(batch.cost, vc, nvc, batch.terminated, batch.done, m, gamma,
+        cadv, cret = gae(batch.cost, vc, nvc, batch.task_end, batch.done, m, gamma,
                          cfg.cost_gae_lambda)
     else:                          # cost-to-go: the episodes are whole, nothing is cut off
         cadv = core.reward_to_go(np.where(m, batch.cost, 0.0), batch.done | ~m, gamma)
@@ -374,7 +397,7 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
                         ret=f32(ret[m]), cost_adv=f32(cadv[m]), cost_ret=f32(cret[m]),
                         discount=f32(discount[m]), n_episodes=len(ep_cost),
                         cost_return=float(np.mean(ep_cost)), cost_return_se=se,
-                        reward_return=float(np.mean(batch.ep_disc_return)))
+                        reward_return=float(np.mean(batch.ep_disc_return)), time_left=time_left)
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,7 +453,7 @@ def fit_critics(agent: PPPOAgent, value_opt, data: BatchTensors, cfg: PPPOConfig
     GAE); the shared layer stays put. Returns the last loss."""
     loss = torch.tensor(math.nan)
     for _ in range(cfg.value_iters):
-        v, vc = agent.values(data.obs)
+        v, vc = agent.values(data.obs, data.time_left)
         loss = ((v - data.ret) ** 2).mean()
         if cfg.cost_adv == "gae":
             loss = loss + ((vc - data.cost_ret) ** 2).mean()
