@@ -870,7 +870,8 @@ def fisher_solve(policy: nn.Module, obs: torch.Tensor, dist_k, vec: torch.Tensor
                  damping: float = 0.1, iters: int = 10) -> torch.Tensor:
     """Return (H + damping I)^{-1} ``vec`` by conjugate gradient, H the Fisher matrix of
     ``policy`` on the states ``obs`` (the Hessian of mean_s KL(pi_k || pi_theta), ``dist_k`` =
-    :func:`policy_dist_params` of pi_k there): the natural-gradient direction of CPO and PCPO."""
+    :func:`policy_dist_params` of pi_k there): the direction of PCPO's KL projection. (CPO
+    needs the product itself for its dual, :func:`pppo_lite.cpo.fisher_product`.)"""
     fvp = fisher_vector_product(lambda: policy_kl(policy, obs, dist_k).mean(),
                                 policy.parameters(), damping)
     return conjugate_gradient(fvp, vec, iters)
