@@ -26,16 +26,13 @@ about T times too small and the projection T times too long); the PPO ratio is t
 stored behaviour log-probabilities (that code divided the current policy by itself); the
 projection is anchored at theta_k, never at an intermediate iterate.
 
-The network (report, Section 4): a shared 10-unit sigmoid layer, then policy, value and cost-value
-heads of 10 units each. theta is everything pi_theta depends on, the shared layer and the policy
-head. The value heads read the shared features through a stop-gradient, so fitting them never
-moves pi_theta after the projection has placed it.
-
-Extensions, not in Algorithm 1 (all off in :data:`REPORT_PRESET`), change only the projection's
-target, or shrink a step towards theta_k: the KL-metric projection (PCPO, Yang et al. 2020), a
-margin below C_max, a trust region, a step cap, an entropy bonus, learning-rate annealing; and
-one changes what the value heads see: the remaining time of the task's horizon.
-:data:`TUNED_PRESET` is Algorithm 1 plus the extensions in :data:`TUNED_EXTENSIONS`.
+The network (report, Section 4; :class:`pppo_lite.networks.PPPOAgent`): a shared 10-unit sigmoid
+layer, then policy, value and cost-value heads of 10 units each. theta is the shared layer and the
+policy head; the value heads read the shared features behind a stop-gradient, so fitting them
+never moves pi_theta after the projection has placed it. What we add to Algorithm 1 (a margin below
+C_max, the KL-metric projection of PCPO, a trust region and step cap, annealing, time-aware
+critics) is in :mod:`pppo_lite.pppo_extensions`, all off in :data:`REPORT_PRESET`;
+:data:`TUNED_PRESET` is Algorithm 1 plus the extensions named in :data:`TUNED_EXTENSIONS`.
 """
 from __future__ import annotations
 
@@ -46,25 +43,26 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from pppo_lite import cmdp, core
 from pppo_lite.core import flat_grad, flat_params
 from pppo_lite.fast import pppo as fast_ops
+from pppo_lite.networks import PPPOAgent
 from pppo_lite.ppo import clip_surrogate
+from pppo_lite.pppo_extensions import (TUNED_EXTENSIONS, PPPOExtensions, kl_direction,
+                                       pooled_cost_se, projection_target, step_kl)
 
-__all__ = ["PPPOConfig", "REPORT_PRESET", "TUNED_EXTENSIONS", "TUNED_PRESET", "PPPOAgent",
+__all__ = ["PPPOConfig", "REPORT_PRESET", "TUNED_PRESET",
            "predicted_cost", "project_half_space", "project_half_space_metric",
-           "projection_target", "cost_surrogate", "BatchTensors", "prepare_batch",
-           "episode_advantages", "policy_at", "cost_grad", "ppo_clip_steps", "kl_direction",
-           "step_kl", "fit_critics", "pppo_update", "make_agent",
-           "train"]
+           "cost_surrogate", "BatchTensors", "prepare_batch", "episode_advantages", "policy_at",
+           "cost_grad", "ppo_clip_steps", "fit_critics", "pppo_update", "make_agent", "train"]
 
 
 @dataclass(frozen=True)
-class PPPOConfig:
+class PPPOConfig(PPPOExtensions):
     """Hyperparameters of PPPO (names: the glossary in :mod:`pppo_lite.core`). Defaults are the
-    report's (Section 4) where it gives them."""
+    report's (Section 4) where it gives them. The fields below are Algorithm 1's; those it
+    inherits from :class:`~pppo_lite.pppo_extensions.PPPOExtensions` are what we add."""
 
     env_id: str = "pppo_lite/CartPoleLeft-v0"
     """Registered CMDP id, built with ``pppo_lite.make_vec(env_id, episodes_per_batch)``."""
@@ -98,60 +96,23 @@ class PPPOConfig:
     cost_limit: float | None = None
     """C_max; None takes the environment's (100 on CartPoleLeft-v0)."""
 
-    # ---- Extensions, not in Algorithm 1 (all off in REPORT_PRESET) ---------------------------
-    projection: str = "l2"
-    """"l2" (Eq. P2, the report), "kl" (the Fisher metric of PCPO) or "none" (PPO + fallback)."""
-    cost_margin: float = 0.0
-    """Share of C_max held back: the projection's target is (1 - cost_margin) C_max; in [0, 1)."""
-    cost_margin_se: float = 0.0
-    """z: the target is also lowered by z standard errors of the J[C] estimate, so that a batch
-    of the projected policy stays under C_max with probability about Phi(z); typical 0-3."""
-    cost_se_window: int = 1
-    """W: that standard error pools the episode-cost variances of the last W batches; 1-20."""
-    cost_recovery: float = 1.0
-    """rho: a safe batch above the target is asked to close only rho of the gap; in [0, 1]."""
-    cost_deadband: float = 0.0
-    """b: the part of that gap (units of J[C]) never asked for (0: the plain target)."""
-    max_kl: float | None = None
-    """delta: shrink the step towards theta_k until mean KL(pi_k || pi_k+1) <= delta, since the
-    linear model of Eq. (P1) holds only near pi_k (None: off); typical 0.005-0.05."""
-    max_step: float | None = None
-    """Cap on ||theta_k+1 - theta_k|| (None: off); typical 0.2-1."""
-    ent_coef: float = 0.0
-    """c_2, entropy bonus of the PPO-clip steps (Schulman et al. 2017, Eq. 9); typical 0-0.01."""
-    anneal_lr: bool = False
-    """Decay gamma_p linearly to 0 over the iterations, so that late steps are small."""
-    critic_time: bool = False
-    """The value heads also read the remaining time 1 - t/H, H the task's horizon (the env's
-    ``task_horizon``; ignored without one), so they can represent the finite-horizon value, as
-    sDQN's critics do."""
-
     # ---- Implementation ---------------------------------------------------------------------
     log_std_init: float = -0.5
     """Initial log sigma of the Gaussian head on a ``Box`` action space (unused otherwise)."""
-    kl_damping: float = 0.1
-    """Damping added to the Fisher matrix of the KL projection (H + damping I)."""
-    cg_iters: int = 10
-    """Conjugate-gradient iterations for H^{-1} g_C in the KL projection."""
     fast: bool = True
     """Take :mod:`pppo_lite.fast.pppo`'s drop-ins where they apply (same results to rounding)."""
 
     def __post_init__(self):
-        core.check_fields(self, counts=("iterations", "episodes_per_batch", "policy_iters",
-                                        "cg_iters", "cost_se_window"),
+        core.check_fields(self, counts=("iterations", "episodes_per_batch", "policy_iters"),
                           positive=("clip_eps", "policy_lr", "value_lr", "fallback_lr"),
-                          unit=("gae_lambda", "cost_gae_lambda", "cost_recovery"),
-                          nonnegative=("cost_margin_se", "cost_deadband", "ent_coef", "kl_damping"),
-                          optional_positive=("max_step", "max_kl"))
+                          unit=("gae_lambda", "cost_gae_lambda"))
+        super().__post_init__()
         core.check_int("value_iters", self.value_iters, minimum=0)
         if len(self.hidden_sizes) != 2 or not all(isinstance(h, int) and h > 0
                                                   for h in self.hidden_sizes):
             raise ValueError(f"hidden_sizes must be (shared width, head width), positive "
                              f"integers, got {self.hidden_sizes!r}")
-        if not (isinstance(self.cost_margin, (int, float)) and 0 <= self.cost_margin < 1):
-            raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
         core.check_choice("cost_adv", self.cost_adv, ("gae", "rtg"))
-        core.check_choice("projection", self.projection, ("l2", "kl", "none"))
         if not isinstance(self.log_std_init, (int, float)) or not math.isfinite(self.log_std_init):
             raise ValueError(f"log_std_init must be a finite number, got {self.log_std_init!r}")
         core.check_cost_limit(self.cost_limit)
@@ -159,16 +120,6 @@ class PPPOConfig:
 
 #: The report's hyperparameters (Section 4): Algorithm 1 with no extension.
 REPORT_PRESET = PPPOConfig()
-#: The extensions of :data:`TUNED_PRESET`, each against a failure of Algorithm 1 at 5 episodes
-#: per batch: a margin of 10% of C_max plus 2.33 pooled standard errors (a batch of the projected
-#: policy then stays under C_max with probability about 99%, the report's "solved" criterion), a
-#: trust region and a step cap (the first-order model of Eq. (P1) only holds near pi_k),
-#: annealing (small late steps keep a solved policy solved), and value heads that read the
-#: remaining time (with gamma = 1 and a horizon that ends the task, the value of a state depends
-#: on how many steps are left). ``benchmarks/NOTES_pppo.md`` and ``benchmarks/NOTES_fidelity.md``
-#: have the measurements behind them.
-TUNED_EXTENSIONS = dict(cost_margin=0.1, cost_margin_se=2.33, cost_se_window=5, max_kl=0.02,
-                        max_step=0.5, anneal_lr=True, critic_time=True)
 #: Algorithm 1 plus :data:`TUNED_EXTENSIONS`, with 60 episodes per batch (J[C] and g_C are then
 #: estimated well enough for a margin of a few standard errors to leave room under C_max) and
 #: larger steps (gamma_p = gamma_s = 0.01, 400 iterations).
@@ -226,19 +177,6 @@ def project_half_space(theta, theta_k, cost_grad, cost_return, cost_limit):
                                      direction=cost_grad)
 
 
-def projection_target(cost_return: float, cost_se: float, cost_limit: float,
-                      cfg: PPPOConfig) -> float:
-    """Return the right-hand side the projection aims at: C_max in Algorithm 1; with the margin
-    extensions (1 - cost_margin) C_max - z SE, and for a safe batch above that, J[C] less only
-    rho of the gap beyond the dead band b."""
-    target = max(cost_limit * (1.0 - cfg.cost_margin) - cfg.cost_margin_se * cost_se, 0.0)
-    if cost_return <= cost_limit and cost_return > target \
-            and (cfg.cost_recovery < 1 or cfg.cost_deadband > 0):
-        target = cost_return - cfg.cost_recovery * max(cost_return - target - cfg.cost_deadband,
-                                                       0.0)
-    return target
-
-
 def cost_surrogate(logp: torch.Tensor, logp_old: torch.Tensor, cost_adv: torch.Tensor,
                    discount: torch.Tensor, n_episodes: int) -> torch.Tensor:
     """Return L_C(theta) = (1/N) sum gamma^t r_t(theta) A^C_t, whose gradient at theta_k is g_C.
@@ -253,69 +191,6 @@ def cost_surrogate(logp: torch.Tensor, logp_old: torch.Tensor, cost_adv: torch.T
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     ratio = torch.exp(logp - logp_old.detach())
     return (discount * ratio * cost_adv).sum() / n_episodes         # Eq. (P4)
-
-
-# --------------------------------------------------------------------------------------------
-# The network (report, Section 4)
-# --------------------------------------------------------------------------------------------
-class PPPOAgent(nn.Module):
-    """The report's network: obs -> shared sigmoid layer -> policy head (softmax logits, or the
-    mean of a Gaussian with a state-independent log sigma for a ``Box``, which the report does
-    not have), value head and cost-value head (each a sigmoid layer -> 1 output, on the shared
-    features behind a stop-gradient). LeCun normal weights, zero biases.
-
-    ``agent.policy`` (a :class:`core.CategoricalPolicy` or :class:`core.GaussianPolicy`) holds
-    theta; ``agent.value_parameters()`` the two value heads.
-    """
-
-    def __init__(self, obs_dim: int, n_actions: int, hidden_sizes=(10, 10),
-                 generator: torch.Generator | None = None, continuous: bool = False,
-                 log_std_init: float = -0.5, horizon: int | None = None):
-        super().__init__()
-        shared, head = hidden_sizes
-        lin = nn.Linear(obs_dim, shared)
-        core.init_linear(lin, "lecun_normal", generator)
-        self.shared = nn.Sequential(lin, nn.Sigmoid())
-        self.pi_head = core.mlp([shared, head, n_actions], "sigmoid", "lecun_normal", generator)
-        self.horizon = horizon          # set: the value heads also read 1 - t/H
-        n_in = shared + (horizon is not None)
-        self.v_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
-        self.vc_head = core.mlp([n_in, head, 1], "sigmoid", "lecun_normal", generator)
-        net = nn.Sequential(self.shared, self.pi_head)
-        self.continuous = bool(continuous)
-        self.policy = (core.GaussianPolicy(net, n_actions, log_std_init) if self.continuous
-                       else core.CategoricalPolicy(net))
-
-    def policy_parameters(self) -> list[nn.Parameter]:
-        """theta: the shared layer and the policy head, in ``flat_params(agent.policy)`` order."""
-        return list(self.policy.parameters())
-
-    def value_parameters(self) -> list[nn.Parameter]:
-        """phi: the reward and cost value heads."""
-        return list(self.v_head.parameters()) + list(self.vc_head.parameters())
-
-    def values(self, obs: torch.Tensor, time_left: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient
-        (and the remaining time 1 - t/H, shape (B,), when the agent has a horizon)."""
-        feat = self.critic_features(obs, time_left)
-        return self.v_head(feat).squeeze(-1), self.vc_head(feat).squeeze(-1)
-
-    def critic_features(self, obs: torch.Tensor, time_left: torch.Tensor | None = None):
-        """The value heads' input: the shared features, detached, and 1 - t/H if timed."""
-        feat = self.shared(obs).detach()
-        if self.horizon is None:
-            return feat
-        return torch.cat([feat, time_left.reshape(-1, 1).to(feat.dtype)], 1)
-
-    def log_prob_and_dist(self, obs: torch.Tensor, act: torch.Tensor):
-        """Return (log pi(a|s), (B,); the distribution: log pi(.|s), (B, n_actions), or
-        (mu, log sigma)) from one forward pass."""
-        if self.continuous:
-            dist = self.policy.dist_params(obs)
-            return self.policy.log_prob(obs, act), dist
-        logp_all = self.policy.log_probs(obs)
-        return logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1), logp_all
 
 
 def make_agent(env, cfg: PPPOConfig, generator: torch.Generator) -> PPPOAgent:
@@ -434,19 +309,6 @@ def ppo_clip_steps(agent: PPPOAgent, policy_opt, data: BatchTensors, cfg: PPPOCo
     return float(obj.detach()), clip_info
 
 
-def kl_direction(agent: PPPOAgent, data: BatchTensors, cost_grad: torch.Tensor, dist_k,
-                 damping: float = 0.1, iters: int = 10) -> torch.Tensor:
-    """Return H^{-1} g_C, H (+ damping I) the Fisher matrix of pi at theta_k (``dist_k``, from
-    :func:`policy_at`): the direction of PCPO's KL projection (Yang et al. 2020, Eq. 6)."""
-    return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
-
-
-def step_kl(agent: PPPOAgent, data: BatchTensors, dist_k) -> float:
-    """Return mean_s KL(pi_k(.|s) || pi_theta(.|s)) over the batch at the current theta."""
-    with torch.no_grad():
-        return float(core.policy_kl(agent.policy, data.obs, dist_k).mean())
-
-
 def fit_critics(agent: PPPOAgent, value_opt, data: BatchTensors, cfg: PPPOConfig,
                 iteration: int) -> float:
     """Take ``cfg.value_iters`` gradient steps on the squared errors of V (and of V_C with cost
@@ -556,8 +418,7 @@ def train(cfg: PPPOConfig, env=None, *, progress: bool = False, callback=None) -
             policy_opt.param_groups[0]["lr"] = cfg.policy_lr * (1.0 - it / cfg.iterations)
         batch = core.collect_episodes(env, lambda o: agent.policy.act(o, rng), rng)  # step 1
         data = prepare_batch(agent, batch, gamma, cfg)                               # step 2
-        cost_vars = (cost_vars + [data.cost_return_se ** 2 * data.n_episodes])[-cfg.cost_se_window:]
-        pooled_se = math.sqrt(sum(cost_vars) / len(cost_vars) / data.n_episodes)
+        cost_vars, pooled_se = pooled_cost_se(cost_vars, data, cfg.cost_se_window)   # extension
         info = pppo_update(agent, policy_opt, value_opt, data, cost_limit, cfg, it, pooled_se)
         env_steps, episodes = env_steps + batch.n_steps, episodes + len(batch.ep_return)
         hist.log(iteration=it, env_steps=env_steps, episodes=episodes,

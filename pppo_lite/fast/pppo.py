@@ -4,12 +4,12 @@ Each function here has the signature of a reference in :mod:`pppo_lite.pppo` and
 same quantity (``tests/test_fast_pppo.py`` holds them equal):
 
 =========================  ==========================================  =======================
-fast                       reference (pppo.py)                         equal to
+fast                       reference                                   equal to
 =========================  ==========================================  =======================
 :func:`policy_at`          :func:`pppo_lite.pppo.policy_at`            float32 rounding
 :func:`cost_grad`          :func:`pppo_lite.pppo.cost_grad`            float32 rounding
 :func:`ppo_clip_steps`     :func:`pppo_lite.pppo.ppo_clip_steps`       float32 rounding
-:func:`step_kl`            :func:`pppo_lite.pppo.step_kl`              float32 rounding
+:func:`step_kl`            :func:`pppo_lite.pppo_extensions.step_kl`   float32 rounding
 :func:`fit_critics`        :func:`pppo_lite.pppo.fit_critics`          float32 rounding
 :func:`episode_gae`        :func:`pppo_lite.pppo.episode_advantages`   float64 rounding
 =========================  ==========================================  =======================
@@ -161,7 +161,7 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
     """``cfg.value_iters`` gradient steps on the value heads' squared error, with numpy
     gradients, on the shared features at the new theta; returns the last loss."""
     feat = numpy_forward(agent.shared, data.obs.numpy())
-    if agent.horizon is not None:            # the remaining time, as PPPOAgent.critic_features
+    if agent.horizon is not None:            # the remaining time, as networks.PPPOAgent.critic_features
         feat = np.concatenate([feat, data.time_left.numpy()[:, None].astype(feat.dtype)], 1)
     heads = [(agent.v_head, data.ret.numpy())]
     if cfg.cost_adv == "gae":
