@@ -10,9 +10,11 @@ tasks) at a fixed environment-step budget for a few seeds, and print one table:
   iterations (:func:`pppo_lite.experiment.run_metrics`, ``final_return`` / ``final_cost``), as
   mean +- standard error across seeds;
 * ``C_max``; ``under C_max``: "yes" if the seeds' mean J[C] <= C_max, and how many seeds are;
-* ``steps``: the mean env steps a run used (the episode-batch agents stop at the iteration
-  count that ``budget`` whole episodes of the full horizon would take, so tasks whose episodes
-  end early use fewer), ``s/run``: mean wall time per run (rough; a loaded machine inflates it).
+* ``steps``: the mean env steps a run used: every agent is budgeted in env steps, so the table
+  compares like with like (the policy-gradient agents stop after the first iteration that
+  reaches the budget, so they overshoot it by less than one batch; DQN/sDQN's step counts meet
+  it exactly), ``s/run``: mean wall time per run (rough; a loaded
+  machine inflates it).
 
 Agents: random (the floor), PPO (unconstrained), PPO-Lagrangian, CPO and PPPO on every task
 (a Gaussian policy on Box actions); DQN and sDQN on the discrete variants of the Point tasks
@@ -23,7 +25,7 @@ HumanoidCircle-v0) are skipped unless ``--mujoco`` is given: one run there costs
 
 Budget: ``--budget`` env steps per policy-gradient run (default 20,000) and ``--dqn-budget`` per
 DQN/sDQN run (default 8,000; their replay updates make a step ~10-20x dearer). The
-episode-batch agents run at least 2 iterations. At the defaults (3 seeds, 9 tasks) the table
+policy-gradient agents run at least 2 iterations. At the defaults (3 seeds, 9 tasks) the table
 takes roughly 10-15 minutes of one core.
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/suite_table.py [--budget 20000]
@@ -47,11 +49,8 @@ Q_TASKS = {"pppo_lite/PointCircleDiscrete-v0", "pppo_lite/PointGatherDiscrete-v0
 
 def budget_overrides(algo: str, env_id: str, steps: int) -> dict:
     """Config fields giving ``algo`` at most about ``steps`` env steps on ``env_id``."""
-    per_batch = 5 * cmdp.spec_of(env_id).horizon       # 5 whole episodes of at most horizon steps
-    if algo in ("random", "lagrangian", "cpo", "pppo"):
-        return {"iterations": max(2, steps // per_batch)}
-    if algo == "ppo":
-        return {"iterations": max(2, steps // (4 * 128))}   # 4 envs x 128 steps per iteration
+    if algo in PG_AGENTS:          # an upper bound: train_once stops them at the step budget
+        return {"iterations": max(2, steps)}
     warm = max(100, steps // 10)
     if algo == "sdqn":
         return {"total_steps": steps, "learning_starts": warm, "baseline_steps": warm,
@@ -66,11 +65,16 @@ def is_discrete(env_id: str) -> bool:
 
 
 def train_once(algo: str, env_id: str, seed: int, steps: int):
-    """Train one run; return (History, seconds)."""
+    """Train one run of about ``steps`` env steps; return (History, seconds)."""
     _, train = experiment.load_algorithm(algo)
     cfg = experiment.make_config(algo, env_id, seed, **budget_overrides(algo, env_id, steps))
+    # a batch of whole episodes has no fixed size (nor, counting only real transitions, has a
+    # PPO rollout): stop after the iteration that reaches the budget, and after at least 2, so
+    # that the last 20% of iterations is never empty
+    stop = (lambda h, batch: len(h) < 2 or h.last("env_steps") < steps) \
+        if algo in PG_AGENTS else None
     t0 = time.perf_counter()
-    hist = train(cfg)
+    hist = train(cfg, callback=stop)
     return hist, time.perf_counter() - t0
 
 
