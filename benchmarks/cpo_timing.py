@@ -11,7 +11,7 @@ more episodes, so the batch is the same for every network):
    The Fisher-vector products come from the logits' Jacobian for these small categorical
    networks (:func:`pppo_lite.fast.cpo.fisher_product`, the default ``fast`` path); the peer in
    the same run is the same update with the reference products by double backpropagation
-   (:func:`pppo_lite.cpo.fisher_product`, ``fast=False``).
+   (:func:`pppo_lite.core.fisher_product`, ``fast=False``).
 2. Time per solve of Eq. (CPO-1) on the same problem with an explicit matrix H (the damped
    Fisher matrix of the report's network, 72 parameters, from torch.autograd.functional.hessian):
    :func:`pppo_lite.cpo.solve_dual` (closed form), :func:`pppo_lite.cpo.solve_dual_hvp`

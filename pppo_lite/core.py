@@ -24,7 +24,8 @@ Everything here is algorithm-agnostic; each algorithm file (``pg.py``, ``ppo.py`
 * :class:`ValueCritics`: value critics regressed on their targets by Adam on :func:`minibatches`
   (CPO's reward and cost critics), and :func:`explained_variance` of a critic's predictions.
 * Trust-region tools (:func:`flat_params`, :func:`fisher_vector_product`,
-  :func:`conjugate_gradient`), shared by CPO and PPPO's KL projection.
+  :func:`conjugate_gradient`), shared by CPO and PPPO's KL projection, and the policy pieces of
+  CPO's step (:func:`fisher_product`, :func:`dist_and_logp`, :func:`logp_and_kl`).
 * Code that exists only to be fast lives apart, in :mod:`pppo_lite.fast`.
 
 The train() contract
@@ -871,7 +872,7 @@ def fisher_solve(policy: nn.Module, obs: torch.Tensor, dist_k, vec: torch.Tensor
     """Return (H + damping I)^{-1} ``vec`` by conjugate gradient, H the Fisher matrix of
     ``policy`` on the states ``obs`` (the Hessian of mean_s KL(pi_k || pi_theta), ``dist_k`` =
     :func:`policy_dist_params` of pi_k there): the direction of PCPO's KL projection. (CPO
-    needs the product itself for its dual, :func:`pppo_lite.cpo.fisher_product`.)"""
+    needs the product itself for its dual, :func:`fisher_product`.)"""
     fvp = fisher_vector_product(lambda: policy_kl(policy, obs, dist_k).mean(),
                                 policy.parameters(), damping)
     return conjugate_gradient(fvp, vec, iters)
@@ -1380,3 +1381,121 @@ def make_policy(obs_space, act_space, hidden: Sequence[int] = (64, 64),
 
 
 __all__ += ["GaussianPolicy", "policy_kl", "policy_dist_params", "is_discrete", "make_policy"]
+
+
+# --------------------------------------------------------------------------------------------
+# Trust-region pieces of a policy (CPO's readable references; fast drop-ins in pppo_lite.fast.cpo)
+# --------------------------------------------------------------------------------------------
+def detach_dist(dist):
+    """Return :func:`policy_dist_params`'s output (a tensor, or a tuple for a Gaussian) detached."""
+    return tuple(p.detach() for p in dist) if isinstance(dist, tuple) else dist.detach()
+
+
+def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
+    """Return (:func:`policy_dist_params`, log pi(a|s)) at the current parameters.
+    Fast drop-in (one forward pass): :func:`pppo_lite.fast.cpo.dist_and_logp`."""
+    return policy_dist_params(policy, obs), policy.log_prob(obs, act)
+
+
+def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return (log pi(a|s), KL(pi_k(.|s) || pi(.|s))), both (B,), at the current parameters;
+    ``dist_k`` is :func:`policy_dist_params` of pi_k. Fast drop-in (one forward pass):
+    :func:`pppo_lite.fast.cpo.logp_and_kl`."""
+    return policy.log_prob(obs, act), policy_kl(policy, obs, dist_k)
+
+
+def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
+                   ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Return v -> (H + damping I) v, H the Hessian of the mean KL(pi_k || pi_theta) over ``obs``
+    at theta_k, by double backpropagation (:func:`fisher_vector_product`). Fast drop-in (the
+    logits' Jacobian): :func:`pppo_lite.fast.cpo.fisher_product`."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    dist_k = detach_dist(policy_dist_params(policy, obs))
+    return fisher_vector_product(lambda: policy_kl(policy, obs, dist_k).mean(), params, damping)
+
+
+def check_trust_region_problem(g, b, c, delta) -> None:
+    """Raise TypeError or ValueError unless the data of max_x g^T x s.t. c + b^T x <= 0,
+    (1/2) x^T H x <= delta are sound: g, b finite vectors of one length and one kind (numpy
+    arrays or torch tensors), c a finite number, delta > 0."""
+    if type(g) is not type(b) or not isinstance(g, (np.ndarray, torch.Tensor)):
+        raise TypeError(f"g and b must both be numpy arrays or both torch tensors, got "
+                        f"{type(g).__name__} and {type(b).__name__}")
+    if g.ndim != 1 or tuple(g.shape) != tuple(b.shape) or g.shape[0] < 1:
+        raise ValueError(f"g and b must be vectors of one length, got shapes {tuple(g.shape)} "
+                         f"and {tuple(b.shape)}")
+    check_positive("delta", delta)
+    if not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
+        raise ValueError(f"c (J[C] - C_max) must be a finite number, got {c!r}")
+    for name, v in (("g", g), ("b", b)):
+        finite = torch.isfinite(v).all() if isinstance(v, torch.Tensor) else np.isfinite(v).all()
+        if not bool(finite):
+            raise ValueError(f"{name} has non-finite entries")
+
+
+def spd_solve(H, *rhs) -> tuple:
+    """Return H^{-1} y for each y of ``rhs`` by a Cholesky factorisation, each in the kind (numpy
+    array or torch tensor) and dtype of the first y; float64 arithmetic.
+
+    ``H``: (n, n), symmetric positive definite, of the kind of the ys; else ValueError."""
+    import scipy.linalg
+
+    y0 = rhs[0]
+    n, is_torch = y0.shape[0], isinstance(y0, torch.Tensor)
+    if type(H) is not type(y0) or tuple(H.shape) != (n, n):
+        raise ValueError(f"H must be a {n}x{n} matrix of the same kind as g, got "
+                         f"{type(H).__name__} of shape {tuple(getattr(H, 'shape', ()))}")
+    as_np = (lambda a: a.detach().double().numpy()) if is_torch else \
+        (lambda a: np.asarray(a, dtype=np.result_type(y0.dtype, np.float64)))
+    h = as_np(H)
+    if not np.allclose(h, h.T, rtol=1e-6, atol=1e-12 * float(np.abs(h).max())):
+        raise ValueError("H must be symmetric")
+    try:
+        factor = scipy.linalg.cho_factor(h)
+    except np.linalg.LinAlgError:
+        raise ValueError("H must be positive definite (its Cholesky factorisation "
+                         "failed)") from None
+    sols = (scipy.linalg.cho_solve(factor, as_np(y)) for y in rhs)
+    return tuple(torch.as_tensor(x, dtype=y0.dtype) if is_torch else x.astype(y0.dtype, copy=False)
+                 for x in sols)
+
+
+# --------------------------------------------------------------------------------------------
+# Episode batches judged by a reward and a cost critic (CPO's env, values and GAE; the GAE's fast
+# drop-in is in pppo_lite.fast.cpo)
+# --------------------------------------------------------------------------------------------
+def make_episode_env(env, env_id: str, num_envs: int, who: str, cost_limit: float | None = None):
+    """Return ``env``, or ``cmdp.make_vec(env_id, num_envs)`` (with ``cost_limit`` when not None)
+    if it is None, checked to be a vector env of ``num_envs`` sub-envs: an algorithm that runs one
+    whole episode per sub-env per batch (:func:`collect_episodes`) takes its batch size from it."""
+    if env is None:
+        kwargs = {} if cost_limit is None else {"cost_limit": cost_limit}
+        env = cmdp.make_vec(env_id, num_envs, **kwargs)
+    check_vector_env(env, who)
+    if getattr(env, "num_envs", None) != num_envs:
+        raise ValueError(f"env has {getattr(env, 'num_envs', None)} sub-envs but "
+                         f"cfg.episodes_per_batch is {num_envs}")
+    return env
+
+
+def critic_values(critics, obs: np.ndarray) -> np.ndarray:
+    """Return V_k of a (..., obs_dim) array of observations, shape (K, ...), float64, for
+    :class:`ValueCritics` (or its fast drop-in) of K critics."""
+    v = critics(torch.as_tensor(obs.reshape(-1, obs.shape[-1]), dtype=torch.float32))
+    return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
+
+
+def reward_and_cost_gae(batch: Batch, vals: np.ndarray, gamma: float, gae_lambda: float,
+                        cost_gae_lambda: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Return [(A^R, targets of V), (A^C, targets of V_C)], each (T, N), by :func:`gae` with
+    ``vals`` = (critic k, V at obs | next_obs, T, N): critic 0 the reward's, 1 the cost's.
+    Fast drop-in: :func:`pppo_lite.fast.cpo.reward_and_cost_gae`."""
+    return [gae(signal, vals[k, 0], vals[k, 1], batch.task_end, batch.done, gamma, lam)
+            for k, (signal, lam) in enumerate(((batch.rew, gae_lambda),
+                                               (batch.cost, cost_gae_lambda)))]
+
+
+__all__ += ["detach_dist", "dist_and_logp", "logp_and_kl", "fisher_product",
+            "check_trust_region_problem", "spd_solve", "make_episode_env", "critic_values",
+            "reward_and_cost_gae"]

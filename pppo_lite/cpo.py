@@ -7,11 +7,10 @@ of a local model of the reward return, the cost return and the KL to pi_k:
 
 g = grad L_R, b = grad L_C at theta_k (Eq. CPO-5); c = J[C](pi_k) - C_max (> 0: pi_k violates);
 H the Fisher matrix, the Hessian of the mean KL(pi_k || pi_theta) at theta_k, so delta bounds the
-KL itself. The paper writes it so, and so does the report's code (``baselines.py``: ``quad_form(
-theta - theta_k, H) <= 2 * delta``), which ran Section 4's grid of delta values: they are in this
-convention and used unchanged, as is Appendix B's 0.01. Its text writes x^T H x <= delta.
-When no x of the trust region meets the linearised constraint, the *recovery* step lowers the cost
-as fast as the region allows:
+KL itself, as in the paper and the report's code (``baselines.py``: ``quad_form(theta - theta_k,
+H) <= 2 * delta``), whose Section 4 grid of delta we use unchanged; the report's text writes
+x^T H x <= delta. When no x of the trust region meets the linearised constraint, the *recovery*
+step lowers the cost as fast as the region allows:
 
     x = -sqrt(2 delta / s) H^{-1} b,   s = b^T H^{-1} b                                 (Eq. CPO-2)
 
@@ -38,8 +37,8 @@ see the upper confidence bound of the batch's estimate (sigma_C: the per-episode
     c = J[C] + kappa sigma_C / sqrt(N_episodes) - C_max                                 (Eq. CPO-6)
 
 Plain CPO steers the noisy estimate to C_max, so the true cost sits at the limit on average; with
-kappa it settles about kappa standard errors under it. A margin for one batch's sampling error, it
-is not the paper's safety factor, which shapes the cost (Section 6.3: a shaped cost C^+ >= C).
+kappa it settles about kappa standard errors under it. It is not the paper's safety factor, which
+shapes the cost (Section 6.3: C^+ >= C).
 
 Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 1. Run ``episodes_per_batch`` whole episodes (:func:`pppo_lite.core.collect_episodes`).
@@ -50,9 +49,9 @@ Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 6. Backtracking line search on theta_k + beta^j x (:func:`line_search`); theta_k if none passes.
 7. Fit both critics on the batch's GAE targets (:class:`pppo_lite.core.ValueCritics`).
 
-``CPOConfig.fast`` (default) takes the drop-ins of :mod:`pppo_lite.fast.cpo` for steps 2, 4 and 7.
-:mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy, as the report did (Appendix B's text:
-"it required learning pycvx"), the reference the tests and chapter 5 hold :func:`solve_dual` to.
+``CPOConfig.fast`` (default) swaps in :mod:`pppo_lite.fast.cpo` for the core pieces of steps 2, 4,
+7. :mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy as the report did (Appendix B: "it
+required learning pycvx"): the tests and chapter 5 hold :func:`solve_dual` to it.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, Constrained Policy Optimization, ICML 2017
 (arXiv:1705.10528). J. Schulman et al., Trust Region Policy Optimization, ICML 2015; GAE, ICLR 2016.
@@ -74,25 +73,22 @@ from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
            "dual_case", "assemble_step", "LineSearchResult", "line_search", "cpo_surrogates",
-           "episode_weights", "cost_bound", "fisher_product", "cpo_update", "dist_and_logp", "logp_and_kl",
-           "reward_and_cost_gae", "train"]
+           "episode_weights", "cost_bound", "cpo_update", "train"]
 
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
-"""The cases of the closed-form solution; History's ``case`` column stores the index.
-``trust_region``: the plane misses the trust region on the safe side (or b = 0 and c <= 0), the
-TRPO step sqrt(2 delta/q) H^{-1} g; ``dual_inactive``: nu* = 0; ``dual_active``: the step lies on
-the plane; ``recovery``: c > 0 and B <= 0 (or b = 0 and c > 0), Eq. (CPO-2)."""
+"""The closed form's cases (History's ``case`` is the index): ``trust_region``, the plane misses
+the region on the safe side (or b = 0, c <= 0): TRPO's sqrt(2 delta/q) H^{-1} g; ``dual_inactive``:
+nu* = 0; ``dual_active``: the step is on the plane; ``recovery``: c > 0 and B <= 0 (or b = 0 and
+c > 0), Eq. (CPO-2)."""
 
 DELTA_GRID = (0.1, 0.5, 0.05, 0.01, 0.005, 0.001)
-"""The report's grid of trust-region sizes delta (Section 4; the best was 0.05), the values its code
-ran with, which bound (1/2) x^T H x as ours do."""
+"""The report's grid of delta (Section 4; best 0.05) as its code ran it: bounds on (1/2) x^T H x."""
 
 
 @dataclass(frozen=True)
 class CPOConfig:
-    """Hyperparameters of CPO; defaults are the report's (Sections 3.1 and 4) and the paper's.
-
-    "The report" in a field's line is its text unless the line names its code."""
+    """Hyperparameters of CPO: the report's (Sections 3.1, 4; its text unless a line names its
+    code) and the paper's."""
 
     # ---- The report's CPO (Sections 3.1 and 4) ----
     seed: int = 0
@@ -115,9 +111,8 @@ class CPOConfig:
     init: str = "truncated_normal"
     """Policy initialisation (the report: truncated normal weights and biases)."""
 
-    # ---- The CPO paper's conjugate gradient, line search and GAE critics (the report had none:
-    # its code solves Eq. CPO-1 by cvxpy, its text's Appendix B has G_t as the critic and no line
-    # search); the critics' size and their Adam fit are ours ----
+    # ---- The CPO paper's CG, line search and GAE critics (not in the report: its code solves Eq.
+    # CPO-1 by cvxpy, its Appendix B uses G_t, no line search); the critics' size and fit are ours
     cg_iters: int = 10
     """Conjugate-gradient iterations per solve of H v = g and H w = b; typical 10-20."""
     backtrack_coeff: float = 0.8
@@ -141,8 +136,7 @@ class CPOConfig:
 
     # ---- An extension, in neither the report nor the paper: off by default ----
     cost_margin_se: float = 0.0
-    """kappa >= 0: step for the upper confidence bound J[C] + kappa s.e.(J[C]) of the batch's
-    estimate (Eq. CPO-6). 0 = plain CPO. Typical 0-2."""
+    """kappa >= 0 of Eq. (CPO-6): step for J[C] + kappa s.e.(J[C]); 0 = plain CPO; typical 0-2."""
 
     fast: bool = True
     """Take the drop-ins of :mod:`pppo_lite.fast.cpo` (same results to float rounding)."""
@@ -150,26 +144,23 @@ class CPOConfig:
     def __post_init__(self):
         core.check_fields(self, counts=("iterations", "episodes_per_batch", "cg_iters",
                                         "max_backtracks", "value_iters"),
-                          positive=("delta", "value_lr"), unit=("gae_lambda", "cost_gae_lambda"))
+                          positive=("delta", "value_lr"), unit=("gae_lambda", "cost_gae_lambda"),
+                          nonnegative=("damping", "cost_margin_se"))
         if self.value_minibatch_size is not None:
             core.check_int("value_minibatch_size", self.value_minibatch_size)
         core.check_cost_limit(self.cost_limit)
-        core.check_nonnegative("damping", self.damping)
-        core.check_nonnegative("cost_margin_se (kappa)", self.cost_margin_se)
         if not (isinstance(self.backtrack_coeff, (int, float)) and 0 < self.backtrack_coeff < 1):
             raise ValueError(f"backtrack_coeff must lie in (0, 1), got {self.backtrack_coeff!r}")
-        core.check_sizes("hidden_sizes", self.hidden_sizes)
-        core.check_sizes("value_hidden_sizes", self.value_hidden_sizes)
-        core.check_choice("activation", self.activation, ("sigmoid", "tanh", "relu"))
-        core.check_choice("value_activation", self.value_activation, ("sigmoid", "tanh", "relu"))
+        for name in ("hidden_sizes", "value_hidden_sizes"):
+            core.check_sizes(name, getattr(self, name))
+        for name in ("activation", "value_activation"):
+            core.check_choice(name, getattr(self, name), ("sigmoid", "tanh", "relu"))
         core.check_choice("init", self.init, ("lecun_normal", "truncated_normal", "orthogonal"))
         if not isinstance(self.fast, bool):
             raise ValueError(f"fast must be True or False, got {self.fast!r}")
 
 
-# --------------------------------------------------------------------------------------------
-# The CPO step, Eqs. (CPO-1)-(CPO-4): the closed-form dual
-# --------------------------------------------------------------------------------------------
+# ---- The CPO step, Eqs. (CPO-1)-(CPO-4): the closed-form dual --------------------------------
 class CPOStep(NamedTuple):
     """The solution of Eq. (CPO-1): ``step`` x (the type of g), ``case`` (one of :data:`CASES`),
     the multipliers ``kl_mult`` (lambda) and ``cost_mult`` (nu; for the recovery step its scale
@@ -181,24 +172,6 @@ class CPOStep(NamedTuple):
     cost_mult: float
     reward_gain: float
     cost_change: float
-
-
-def _check_problem(g, b, c, delta):
-    """Raise TypeError or ValueError unless g, b are finite vectors of one kind, c is finite and
-    delta > 0."""
-    if type(g) is not type(b) or not isinstance(g, (np.ndarray, torch.Tensor)):
-        raise TypeError(f"g and b must both be numpy arrays or both torch tensors, got "
-                        f"{type(g).__name__} and {type(b).__name__}")
-    if g.ndim != 1 or tuple(g.shape) != tuple(b.shape) or g.shape[0] < 1:
-        raise ValueError(f"g and b must be vectors of one length, got shapes {tuple(g.shape)} "
-                         f"and {tuple(b.shape)}")
-    core.check_positive("delta", delta)
-    if not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
-        raise ValueError(f"c (J[C] - C_max) must be a finite number, got {c!r}")
-    for name, v in (("g", g), ("b", b)):
-        finite = torch.isfinite(v).all() if isinstance(v, torch.Tensor) else np.isfinite(v).all()
-        if not bool(finite):
-            raise ValueError(f"{name} has non-finite entries")
 
 
 def _dual_value(num: float, slope: float, lam: float, const: float) -> float:
@@ -274,33 +247,12 @@ def assemble_step(g, b, v, w, c: float, delta: float) -> CPOStep:
 
 
 def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
-    """Return the exact solution of Eq. (CPO-1) for an explicit matrix H, by the closed form.
-
-    Implements Eqs. (CPO-2)-(CPO-4), the analytical solution of Achiam et al. (2017, Appendix
-    10.2). ``g``, ``b``: (n,) numpy arrays or torch tensors (both of one kind), the reward and cost
-    surrogate gradients; ``c`` = J[C] - C_max; ``delta`` > 0; ``H``: (n, n) symmetric positive
-    definite of the same kind, the Fisher matrix with damping. The step has the type and dtype of g.
-    """
-    import scipy.linalg
-
-    _check_problem(g, b, c, delta)
-    n, is_torch = g.shape[0], isinstance(g, torch.Tensor)
-    if type(H) is not type(g) or tuple(H.shape) != (n, n):
-        raise ValueError(f"H must be a {n}x{n} matrix of the same kind as g, got "
-                         f"{type(H).__name__} of shape {tuple(getattr(H, 'shape', ()))}")
-    as_np = (lambda a: a.detach().double().numpy()) if is_torch else \
-        (lambda a: np.asarray(a, dtype=np.result_type(g.dtype, np.float64)))
-    h = as_np(H)
-    if not np.allclose(h, h.T, rtol=1e-6, atol=1e-12 * float(np.abs(h).max())):
-        raise ValueError("H must be symmetric")
-    try:
-        factor = scipy.linalg.cho_factor(h)
-    except np.linalg.LinAlgError:
-        raise ValueError("H must be positive definite (its Cholesky factorisation "
-                         "failed)") from None
-    v, w = (scipy.linalg.cho_solve(factor, as_np(y)) for y in (g, b))
-    v, w = ((torch.as_tensor(v, dtype=g.dtype), torch.as_tensor(w, dtype=g.dtype)) if is_torch
-            else (v.astype(g.dtype, copy=False), w.astype(g.dtype, copy=False)))
+    """Return the exact solution of Eq. (CPO-1) for an explicit matrix H: the closed form of
+    Eqs. (CPO-2)-(CPO-4) (Achiam et al. 2017, Appendix 10.2). ``g``, ``b``: (n,) numpy arrays or
+    torch tensors of one kind; ``c`` = J[C] - C_max; ``delta`` > 0; ``H``: (n, n) of g's kind, the
+    damped Fisher matrix (symmetric positive definite). The step has g's type and dtype."""
+    core.check_trust_region_problem(g, b, c, delta)
+    v, w = core.spd_solve(H, g, b)                    # H^{-1} g, H^{-1} b by Cholesky
     return assemble_step(g, b, v, w, float(c), float(delta))
 
 
@@ -310,7 +262,7 @@ def solve_dual_hvp(g: torch.Tensor, b: torch.Tensor, c: float, delta: float,
     """Return the solution of Eq. (CPO-1) from products v -> H v only (steps 4-5): the closed
     form of :func:`solve_dual` with H^{-1} g and H^{-1} b by :func:`conjugate_gradient`
     (``cg_iters`` iterations at most). With n iterations it is :func:`solve_dual` to rounding."""
-    _check_problem(g, b, c, delta)
+    core.check_trust_region_problem(g, b, c, delta)
     if not isinstance(g, torch.Tensor):
         raise TypeError("solve_dual_hvp works on torch tensors")
     v = conjugate_gradient(hvp, g, iters=cg_iters, tol=cg_tol)
@@ -319,9 +271,7 @@ def solve_dual_hvp(g: torch.Tensor, b: torch.Tensor, c: float, delta: float,
     return assemble_step(g, b, v, w, float(c), float(delta))
 
 
-# --------------------------------------------------------------------------------------------
-# The line search (step 6), the surrogates (Eq. CPO-5) and the cost bound (Eq. CPO-6)
-# --------------------------------------------------------------------------------------------
+# ---- The line search (step 6), the surrogates (Eq. CPO-5) and the cost bound (Eq. CPO-6) ----
 class LineSearchResult(NamedTuple):
     """Outcome of :func:`line_search`: ``accepted``; ``scale`` = beta^j of the accepted step
     (0.0 if none); ``n_backtracks`` = j (``max_backtracks`` if none); the measured ``kl``,
@@ -388,19 +338,7 @@ def episode_weights(batch: core.Batch, gamma: float) -> torch.Tensor:
     return torch.as_tensor(disc[batch.valid] / len(batch.ep_return), dtype=torch.float32)
 
 
-# --------------------------------------------------------------------------------------------
-# One CPO update (steps 3-6), the critics' GAE (step 2) and training
-# --------------------------------------------------------------------------------------------
-def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
-                   ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Return v -> (H + damping I) v, H the Hessian of the mean KL(pi_k || pi_theta) over ``obs``
-    at theta_k, by double backpropagation (:func:`pppo_lite.core.fisher_vector_product`)."""
-    params = [p for p in policy.parameters() if p.requires_grad]
-    dist_k = _detach(core.policy_dist_params(policy, obs))
-    return core.fisher_vector_product(lambda: core.policy_kl(policy, obs, dist_k).mean(), params,
-                                      damping)
-
-
+# ---- One CPO update (steps 3-6), the critics' GAE (step 2) and training ----------------------
 def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew: torch.Tensor,
                adv_cost: torch.Tensor, weight: torch.Tensor, c: float, delta: float,
                damping: float = 0.01, cg_iters: int = 10, backtrack_coeff: float = 0.8,
@@ -408,19 +346,16 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """Take one CPO step on ``policy`` in place (steps 3-6); return its diagnostics.
 
     ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost``, ``weight`` (B,): the batch's valid
-    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast`` takes the drop-ins of
-    :mod:`pppo_lite.fast.cpo`. Diagnostics: ``case`` (index into
-    :data:`CASES`), ``kl_mult``, ``cost_mult``, ``kl_model`` ((1/2) x^T H x of the full step),
-    ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, ``reward_gain_pred`` and
-    ``cost_change_pred`` (g^T x, b^T x of the accepted step), ``surr_reward_change``,
-    ``surr_cost_change`` (measured dL_R, dL_C), ``g_norm``, ``b_norm``.
-    """
+    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast``: :mod:`pppo_lite.fast.cpo`'s
+    drop-ins. Diagnostics: ``case`` (index into :data:`CASES`), ``kl_mult``, ``cost_mult``,
+    ``kl_model`` ((1/2) x^T H x), ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, the
+    accepted step's model ``reward_gain_pred``, ``cost_change_pred`` (g^T x, b^T x) and measured
+    ``surr_reward_change``, ``surr_cost_change`` (dL_R, dL_C), ``g_norm``, ``b_norm``."""
     params = [p for p in policy.parameters() if p.requires_grad]
     theta_k = flat_params(policy)
-    dist_and_logp_, logp_and_kl_ = ((fast_cpo.dist_and_logp, fast_cpo.logp_and_kl) if fast
-                                    else (dist_and_logp, logp_and_kl))
-    dist_k, logp = dist_and_logp_(policy, obs, act)                 # pi_k
-    dist_k, logp_old = _detach(dist_k), logp.detach()
+    impl = fast_cpo if fast else core
+    dist_k, logp = impl.dist_and_logp(policy, obs, act)             # pi_k
+    dist_k, logp_old = core.detach_dist(dist_k), logp.detach()
     surr_rew, surr_cost = cpo_surrogates(logp, logp_old, adv_rew, adv_cost, weight)  # Eq. CPO-5
     core.check_finite("reward surrogate", surr_rew, iteration)
     core.check_finite("cost surrogate", surr_cost, iteration)
@@ -429,7 +364,7 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     core.check_finite("reward gradient g", g, iteration)
     core.check_finite("cost gradient b", b, iteration)
 
-    fvp = (fast_cpo.fisher_product if fast else fisher_product)(policy, obs, damping)
+    fvp = impl.fisher_product(policy, obs, damping)                 # v -> (H + damping I) v
     sol = solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters)   # steps 4-5
     x = sol.step
     kl_model = 0.5 * float(x @ fvp(x))               # before the graph's weights move
@@ -438,7 +373,7 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     def evaluate(scale: float):                       # the policy at theta_k + scale x
         set_flat_params(policy, theta_k + scale * x)
         with torch.no_grad():
-            logp_new, kl = logp_and_kl_(policy, obs, act, dist_k)
+            logp_new, kl = impl.logp_and_kl(policy, obs, act, dist_k)
             kl = core.check_finite("KL", kl.mean(), iteration)
             sr, sc = cpo_surrogates(logp_new, logp_old, adv_rew, adv_cost, weight)
         return float(kl), float(sr) - r0, float(sc) - c0
@@ -454,67 +389,18 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
             "g_norm": float(g.norm()), "b_norm": float(b.norm())}
 
 
-def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
-    """Return (:func:`pppo_lite.core.policy_dist_params`, log pi(a|s)) at the current parameters.
-    Fast drop-in (one forward pass): :func:`pppo_lite.fast.cpo.dist_and_logp`."""
-    return core.policy_dist_params(policy, obs), policy.log_prob(obs, act)
-
-
-def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return (log pi(a|s), KL(pi_k(.|s) || pi(.|s))), both (B,), at the current parameters;
-    ``dist_k`` is :func:`pppo_lite.core.policy_dist_params` of pi_k. Fast drop-in (one forward
-    pass): :func:`pppo_lite.fast.cpo.logp_and_kl`."""
-    return policy.log_prob(obs, act), core.policy_kl(policy, obs, dist_k)
-
-
-def _detach(dist):
-    return tuple(p.detach() for p in dist) if isinstance(dist, tuple) else dist.detach()
-
-
-def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_lambda: float,
-                        cost_gae_lambda: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Return [(A^R, targets of V), (A^C, targets of V_C)], each (T, N), by
-    :func:`pppo_lite.core.gae` with ``vals`` = (critic k, V at obs | next_obs, T, N). Fast
-    drop-in: :func:`pppo_lite.fast.cpo.reward_and_cost_gae`."""
-    return [core.gae(signal, vals[k, 0], vals[k, 1], batch.task_end, batch.done, gamma, lam)
-            for k, (signal, lam) in enumerate(((batch.rew, gae_lambda),
-                                               (batch.cost, cost_gae_lambda)))]
-
-
-def _values(critics, obs: np.ndarray) -> np.ndarray:
-    """V_k of a (..., obs_dim) array of observations, shape (K, ...), float64."""
-    v = critics(torch.as_tensor(obs.reshape(-1, obs.shape[-1]), dtype=torch.float32))
-    return v.double().numpy().reshape(critics.n_critics, *obs.shape[:-1])
-
-
-def make_env(cfg: CPOConfig, env=None):
-    """Return ``env``, or ``pppo_lite.make_vec(cfg.env_id, cfg.episodes_per_batch)`` if None,
-    checked to be a vector env of ``cfg.episodes_per_batch`` sub-envs."""
-    if env is None:
-        kwargs = {} if cfg.cost_limit is None else {"cost_limit": cfg.cost_limit}
-        env = cmdp.make_vec(cfg.env_id, cfg.episodes_per_batch, **kwargs)
-    core.check_vector_env(env, "CPO")
-    if getattr(env, "num_envs", None) != cfg.episodes_per_batch:
-        raise ValueError(f"env has {getattr(env, 'num_envs', None)} sub-envs but "
-                         f"cfg.episodes_per_batch is {cfg.episodes_per_batch}")
-    return env
-
-
 def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
     """Train CPO; return the per-iteration History, the policy and critics as ``hist.agent``.
 
-    ``env``: None or a vector env (:func:`make_env`). Rows: the common keys, ``c``, ``cost_se``,
-    ``c_step`` (Eq. CPO-6), :func:`cpo_update`'s diagnostics, ``cost_pred`` (J[C] + b^T x, to
-    compare with the next row's ``disc_cost``), ``cost_surr`` (J[C] + dL_C), the critics'
-    ``vf_loss``, ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (before the
-    fit).
-    """
+    ``env``: None or a vector env of ``cfg.episodes_per_batch`` sub-envs. Rows: the common keys,
+    ``c``, ``cost_se``, ``c_step`` (Eq. CPO-6), :func:`cpo_update`'s diagnostics, ``cost_pred``
+    (J[C] + b^T x, vs the next row's ``disc_cost``), ``cost_surr`` (J[C] + dL_C), the critics'
+    ``vf_loss``, ``cost_vf_loss`` and explained variances ``vf_ev``, ``cost_vf_ev`` (pre-fit)."""
     if not isinstance(cfg, CPOConfig):
         raise TypeError(f"train needs a CPOConfig, got {type(cfg).__name__}")
     core.setup_torch()
     rng, gen = core.make_generators(cfg.seed)
-    env = make_env(cfg, env)
+    env = core.make_episode_env(env, cfg.env_id, cfg.episodes_per_batch, "CPO", cfg.cost_limit)
     cost_limit = cmdp.cost_limit_of(env, cfg.cost_limit)
     gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
     policy = core.make_policy(env.single_observation_space, env.single_action_space,
@@ -523,7 +409,7 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
         int(np.prod(env.single_observation_space.shape)), cfg.value_hidden_sizes,
         cfg.value_activation, gen, n_critics=2, lr=cfg.value_lr)      # k = 0 reward, 1 cost
     critic_rng = np.random.default_rng(rng.integers(2 ** 63))        # minibatch order
-    gae = fast_cpo.reward_and_cost_gae if cfg.fast else reward_and_cost_gae
+    gae = (fast_cpo if cfg.fast else core).reward_and_cost_gae
     hist = core.History(meta={"algo": "cpo", "config": dataclasses.asdict(cfg),
                               "env_id": cfg.env_id, "cost_limit": cost_limit, "gamma": gamma})
     hist.agent = {"policy": policy, "critics": critics}
@@ -531,7 +417,7 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
     for it in core.iterate(cfg.iterations, progress, "CPO"):
         batch = core.collect_episodes(env, lambda o: policy.act(o, rng), rng)       # step 1
         valid = batch.valid
-        vals = _values(critics, np.stack([batch.obs, batch.next_obs]))   # (2 critics, 2, T, N)
+        vals = core.critic_values(critics, np.stack([batch.obs, batch.next_obs]))  # (2, 2, T, N)
         gaes = gae(batch, vals, gamma, cfg.gae_lambda, cfg.cost_gae_lambda)          # step 2
         (adv_rew, adv_cost), targets = ([a[valid] for a, _ in gaes], [r[valid] for _, r in gaes])
         evs = [core.explained_variance(vals[k, 0][valid], targets[k]) for k in range(2)]

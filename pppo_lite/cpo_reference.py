@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from pppo_lite.core import flat_params
-from pppo_lite.cpo import CPOStep, _check_problem
+from pppo_lite.core import check_trust_region_problem, flat_params
+from pppo_lite.cpo import CPOStep
 
 __all__ = ["solve_qcqp_cvxpy", "explicit_kl_hessian"]
 
@@ -44,7 +44,7 @@ def solve_qcqp_cvxpy(g, b, c: float, delta: float, H, tol: float = 1e-12) -> CPO
     solver's dual values of the two constraints. Raises RuntimeError if the solver fails.
     """
     import cvxpy as cp
-    _check_problem(g, b, c, delta)
+    check_trust_region_problem(g, b, c, delta)
     g64, b64 = (np.asarray(t.detach().cpu().double().numpy() if isinstance(t, torch.Tensor) else t,
                            dtype=np.float64) for t in (g, b))
     H64 = np.asarray(H.detach().cpu().double().numpy() if isinstance(H, torch.Tensor) else H,
@@ -101,7 +101,7 @@ def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     """Return the explicit Hessian of theta -> mean_s KL(pi_k(.|s) || pi_theta(.|s)) at theta_k,
     the current parameters of a categorical ``policy`` (its ``logits_net``), by
     ``torch.autograd.functional.hessian``: the Fisher matrix that
-    :func:`pppo_lite.cpo.fisher_product` and its fast drop-in apply without forming it. Cost
+    :func:`pppo_lite.core.fisher_product` and its fast drop-in apply without forming it. Cost
     O(n_params^2); for checks on small nets and for the cvxpy comparison."""
     net = policy.logits_net
     named = [(n, p.shape) for n, p in net.named_parameters()]

@@ -186,8 +186,8 @@ def test_fisher_vector_product_matches_explicit_kl_hessian():
         v = torch.randn(n, generator=gen, dtype=torch.float64)
         torch.testing.assert_close(fvp(v), h @ v + 0.1 * v, rtol=1e-10, atol=1e-12)
     assert torch.linalg.eigvalsh(h).min() > -1e-12    # the KL Hessian is a Fisher matrix: PSD
-    # cpo.fisher_product, the reference training uses, is this product.
-    ref = cpo.fisher_product(policy, obs, damping=0.1)
+    # core.fisher_product, the reference training uses, is this product.
+    ref = core.fisher_product(policy, obs, damping=0.1)
     v = torch.randn(n, generator=gen, dtype=torch.float64)
     torch.testing.assert_close(ref(v), h @ v + 0.1 * v, rtol=1e-10, atol=1e-12)
 

@@ -1,7 +1,7 @@
 """The fast drop-ins of pppo_lite.fast.cpo held equal to their readable references in
-pppo_lite.cpo, and the fast pieces' own checks against autograd and explicit Hessians.
+pppo_lite.core, and the fast pieces' own checks against autograd and explicit Hessians.
 
-* fast_cpo.fisher_product (the logits' Jacobian) against cpo.fisher_product (double backprop):
+* fast_cpo.fisher_product (the logits' Jacobian) against core.fisher_product (double backprop):
   the same matrix, so in float64 equal to 1e-10 relative; in float32 the two orders of summation
   differ by rounding, which 10 conjugate-gradient iterations amplify (by about the condition
   number of the damped Fisher matrix) to ~4e-5 relative in the step: checked to 1e-3. Where the
@@ -9,7 +9,7 @@ pppo_lite.cpo, and the fast pieces' own checks against autograd and explicit Hes
 * fast_cpo.StackedCritics against core.ValueCritics: the same initial networks, the same
   minibatches and torch's Adam rule, with batched products and a hand-written gradient: equal to
   float32 rounding (~1e-6 relative after 120 Adam steps; checked to 2e-5).
-* fast_cpo.reward_and_cost_gae against cpo.reward_and_cost_gae: GAE works column by column, so
+* fast_cpo.reward_and_cost_gae against core.reward_and_cost_gae: GAE works column by column, so
   one pass over both signals' columns is bit for bit the two passes.
 * cpo.train's first iteration with fast=True against fast=False: the same rollout exactly, the
   step's diagnostics to float32 rounding.
@@ -63,7 +63,7 @@ def test_fast_fisher_product_matches_the_double_backprop_reference():
     policy = core.CategoricalPolicy(core.mlp([4, 6, 3], "sigmoid", "truncated_normal", gen,
                                              output_gain=10.0)).double()
     obs = torch.randn(60, 4, generator=gen, dtype=torch.float64)
-    fast, ref = (f(policy, obs, 0.05) for f in (fast_cpo.fisher_product, cpo.fisher_product))
+    fast, ref = (f(policy, obs, 0.05) for f in (fast_cpo.fisher_product, core.fisher_product))
     for _ in range(3):
         v = torch.randn(sum(p.numel() for p in policy.parameters()), generator=gen,
                         dtype=torch.float64)
@@ -81,7 +81,7 @@ def test_fast_fisher_product_is_the_reference_where_the_jacobian_does_not_apply(
     for policy in (gauss, cat):
         x = v[id(policy)]
         assert torch.equal(fast_cpo.fisher_product(policy, obs, 0.01)(x),
-                           cpo.fisher_product(policy, obs, 0.01)(x))
+                           core.fisher_product(policy, obs, 0.01)(x))
 
 
 def _update_problem():
@@ -100,7 +100,7 @@ def _update_problem():
 
 def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
     policy, obs, act, *_ = _update_problem()
-    fast, ref = fast_cpo.dist_and_logp(policy, obs, act), cpo.dist_and_logp(policy, obs, act)
+    fast, ref = fast_cpo.dist_and_logp(policy, obs, act), core.dist_and_logp(policy, obs, act)
     assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
     params = list(policy.parameters())                               # and so are their gradients
     for a, b in zip(torch.autograd.grad(fast[1].sum(), params),
@@ -111,7 +111,7 @@ def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
     noise = torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
     core.set_flat_params(policy, theta + 0.3 * noise)                # a step away from pi_k
     with torch.no_grad():
-        fast, ref = fast_cpo.logp_and_kl(policy, obs, act, dist_k), cpo.logp_and_kl(
+        fast, ref = fast_cpo.logp_and_kl(policy, obs, act, dist_k), core.logp_and_kl(
             policy, obs, act, dist_k)
     assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
     assert float(ref[1].mean()) > 1e-3                               # a KL is measured
@@ -194,7 +194,7 @@ def test_fast_gae_is_the_reference_bit_for_bit(lambdas):
                                   rng)
     vals = rng.normal(size=(2, 2, *batch.rew.shape))
     fast = fast_cpo.reward_and_cost_gae(batch, vals, 0.99, *lambdas)
-    ref = cpo.reward_and_cost_gae(batch, vals, 0.99, *lambdas)
+    ref = core.reward_and_cost_gae(batch, vals, 0.99, *lambdas)
     for (a_f, r_f), (a_r, r_r) in zip(fast, ref):
         assert np.array_equal(a_f, a_r) and np.array_equal(r_f, r_r)
 

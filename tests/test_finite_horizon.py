@@ -167,7 +167,7 @@ def chain_estimates(estimator: str, task_horizon, fast: bool):
         else:
             obs = torch.as_tensor(np.stack([batch.obs, batch.next_obs]))
             vals = torch.stack([obs @ V_R, obs @ V_C]).double().numpy()   # (2, 2, T, N)
-            gae = fast_cpo.reward_and_cost_gae if fast else cpo.reward_and_cost_gae
+            gae = fast_cpo.reward_and_cost_gae if fast else core.reward_and_cost_gae
             (_, _), (adv_c, ret_c) = gae(batch, vals, 1.0, 1.0, 1.0)
             v = batch.valid
             weight = torch.full((int(v.sum()),), 1.0 / len(batch.ep_return))  # gamma^t / N

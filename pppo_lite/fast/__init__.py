@@ -17,8 +17,8 @@ most of those calls.
   and GAE over whole episodes as one matrix product.
 * :mod:`pppo_lite.fast.cpo`: CPO's Fisher-vector products through the logits' Jacobian, both
   critics fitted as one stacked network with a written-out Adam, and one GAE pass for reward
-  and cost (drop-ins for :func:`pppo_lite.cpo.fisher_product`, :class:`pppo_lite.core.ValueCritics`
-  and :func:`pppo_lite.cpo.reward_and_cost_gae`).
+  and cost (drop-ins for :func:`pppo_lite.core.fisher_product`, :class:`pppo_lite.core.ValueCritics`
+  and :func:`pppo_lite.core.reward_and_cost_gae`).
 * :mod:`pppo_lite.fast.sdqn`: sDQN's per-state LP solved for a whole minibatch of states at once
   (a drop-in for :func:`pppo_lite.sdqn.solve_lp`).
 """

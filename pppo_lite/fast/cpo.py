@@ -1,17 +1,17 @@
-"""CPO's fast path: drop-ins for readable pieces of :mod:`pppo_lite.cpo`.
+"""CPO's fast path: drop-ins for the readable pieces :mod:`pppo_lite.cpo` takes from core.
 
-Each piece has the signature of a reference in :mod:`pppo_lite.cpo` and computes the same
+Each piece has the signature of a reference in :mod:`pppo_lite.core` and computes the same
 quantity; ``tests/test_fast_cpo.py`` holds them equal. ``CPOConfig.fast`` (default True) picks
 these; the notebooks show the references.
 
 ============================  ==========================================  =====================
 fast                          reference                                   equal to
 ============================  ==========================================  =====================
-:func:`fisher_product`        :func:`pppo_lite.cpo.fisher_product`        float rounding (~1e-6)
+:func:`fisher_product`        :func:`pppo_lite.core.fisher_product`       float rounding (~1e-6)
 :class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
-:func:`reward_and_cost_gae`   :func:`pppo_lite.cpo.reward_and_cost_gae`   bit for bit
-:func:`dist_and_logp`         :func:`pppo_lite.cpo.dist_and_logp`         bit for bit
-:func:`logp_and_kl`           :func:`pppo_lite.cpo.logp_and_kl`           bit for bit
+:func:`reward_and_cost_gae`   :func:`pppo_lite.core.reward_and_cost_gae`  bit for bit
+:func:`dist_and_logp`         :func:`pppo_lite.core.dist_and_logp`        bit for bit
+:func:`logp_and_kl`           :func:`pppo_lite.core.logp_and_kl`          bit for bit
 ============================  ==========================================  =====================
 
 Why: the report's policy has 72 parameters and the critics 64 hidden units, so on a CPU a CPO
@@ -131,7 +131,7 @@ JACOBIAN_MAX_ENTRIES = 2_000_000
 
 def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                    ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Drop-in for :func:`pppo_lite.cpo.fisher_product`: v -> (H + damping I) v from the logits'
+    """Drop-in for :func:`pppo_lite.core.fisher_product`: v -> (H + damping I) v from the logits'
     Jacobian (:func:`fisher_vector_product_jacobian`) for a categorical MLP whose Jacobian has at
     most :data:`JACOBIAN_MAX_ENTRIES` entries; the reference (double backpropagation) otherwise."""
     n_params = sum(p.numel() for p in policy.parameters() if p.requires_grad)
@@ -139,29 +139,26 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
     if n_params * obs.shape[0] <= JACOBIAN_MAX_ENTRIES:
         fvp = fisher_vector_product_jacobian(policy, obs, damping)
     if fvp is None:
-        from pppo_lite.cpo import fisher_product as reference
-        fvp = reference(policy, obs, damping)
+        fvp = core.fisher_product(policy, obs, damping)
     return fvp
 
 
 def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
-    """Drop-in for :func:`pppo_lite.cpo.dist_and_logp`: for a categorical policy, log pi(.|s) and
+    """Drop-in for :func:`pppo_lite.core.dist_and_logp`: for a categorical policy, log pi(.|s) and
     log pi(a|s) from one forward pass, bit for bit the reference's; the reference otherwise."""
     if not isinstance(policy, core.CategoricalPolicy):
-        from pppo_lite.cpo import dist_and_logp as reference
-        return reference(policy, obs, act)
+        return core.dist_and_logp(policy, obs, act)
     logp_all = policy.log_probs(obs)
     return logp_all, logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
 
 
 def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop-in for :func:`pppo_lite.cpo.logp_and_kl`: for a categorical policy, log pi(a|s) and the
+    """Drop-in for :func:`pppo_lite.core.logp_and_kl`: for a categorical policy, log pi(a|s) and the
     KL from one forward pass (the line search measures every candidate step), bit for bit the
     reference's; the reference otherwise."""
     if not isinstance(policy, core.CategoricalPolicy):
-        from pppo_lite.cpo import logp_and_kl as reference
-        return reference(policy, obs, act, dist_k)
+        return core.logp_and_kl(policy, obs, act, dist_k)
     logp_all = policy.log_probs(obs)
     logp = logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
     return logp, (dist_k.exp() * (dist_k - logp_all)).sum(-1)
@@ -324,12 +321,11 @@ class StackedCritics:
 # --------------------------------------------------------------------------------------------
 def reward_and_cost_gae(batch: core.Batch, vals: np.ndarray, gamma: float, gae_lambda: float,
                         cost_gae_lambda: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Drop-in for :func:`pppo_lite.cpo.reward_and_cost_gae`: when the two lambdas agree, one
+    """Drop-in for :func:`pppo_lite.core.reward_and_cost_gae`: when the two lambdas agree, one
     :func:`pppo_lite.core.gae` pass over the reward and cost columns side by side (GAE works
     column by column, so the numbers are the same bit for bit); the reference otherwise."""
     if gae_lambda != cost_gae_lambda:
-        from pppo_lite.cpo import reward_and_cost_gae as reference
-        return reference(batch, vals, gamma, gae_lambda, cost_gae_lambda)
+        return core.reward_and_cost_gae(batch, vals, gamma, gae_lambda, cost_gae_lambda)
     cat = lambda a, b: np.concatenate([a, b], axis=1)  # noqa: E731  (reward | cost)
     adv, ret = core.gae(cat(batch.rew, batch.cost), cat(vals[0, 0], vals[1, 0]),
                         cat(vals[0, 1], vals[1, 1]), cat(batch.task_end, batch.task_end),
