@@ -31,14 +31,14 @@ surrogates (rho_t = pi_theta(a_t|s_t) / pi_k(a_t|s_t); A_t GAE advantages of two
 so b = grad J[C] and c + b^T x models J[C](theta_k + x) - C_max to first order. The reward
 advantages are standardised (Eq. CPO-1 depends only on g's direction); the cost advantages are not.
 
-An extension, in neither the report nor the paper: ``cost_margin_se`` = kappa > 0 lets the step
-see the upper confidence bound of the batch's estimate (sigma_C: the per-episode cost returns' s.d.)
+An extension, in neither the report nor the paper (``cost_margin_se`` = kappa, 0 by default): the
+step sees the batch's upper confidence bound (sigma_C: the s.d. of the episodes' cost returns)
 
     c = J[C] + kappa sigma_C / sqrt(N_episodes) - C_max                                 (Eq. CPO-6)
 
 Plain CPO steers the noisy estimate to C_max, so the true cost sits at the limit on average; with
-kappa it settles about kappa standard errors under it. It is not the paper's safety factor, which
-shapes the cost (Section 6.3: C^+ >= C).
+kappa it settles about kappa standard errors under it. (The paper's safety factor instead shapes
+the cost, Section 6.3: C^+ >= C.)
 
 Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 1. Run ``episodes_per_batch`` whole episodes (:func:`pppo_lite.core.collect_episodes`).
@@ -49,9 +49,9 @@ Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 6. Backtracking line search on theta_k + beta^j x (:func:`line_search`); theta_k if none passes.
 7. Fit both critics on the batch's GAE targets (:class:`pppo_lite.core.ValueCritics`).
 
-``CPOConfig.fast`` (default) swaps in :mod:`pppo_lite.fast.cpo` for the core pieces of steps 2, 4,
-7. :mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy as the report did (Appendix B: "it
-required learning pycvx"): the tests and chapter 5 hold :func:`solve_dual` to it.
+``CPOConfig.fast`` (default) swaps :mod:`pppo_lite.fast.cpo` in for core's pieces in steps 2, 4
+and 7. :mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy as the report did (Appendix B:
+"it required learning pycvx"): the tests and chapter 5 hold :func:`solve_dual` to it.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, Constrained Policy Optimization, ICML 2017
 (arXiv:1705.10528). J. Schulman et al., Trust Region Policy Optimization, ICML 2015; GAE, ICLR 2016.
@@ -68,7 +68,6 @@ import torch
 from torch import nn
 
 from pppo_lite import cmdp, core
-from pppo_lite.core import conjugate_gradient, flat_grad, flat_params, set_flat_params
 from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
@@ -78,8 +77,7 @@ __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_d
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
 """The closed form's cases (History's ``case`` is the index): ``trust_region``, the plane misses
 the region on the safe side (or b = 0, c <= 0): TRPO's sqrt(2 delta/q) H^{-1} g; ``dual_inactive``:
-nu* = 0; ``dual_active``: the step is on the plane; ``recovery``: c > 0 and B <= 0 (or b = 0 and
-c > 0), Eq. (CPO-2)."""
+nu* = 0; ``dual_active``: x on the plane; ``recovery``: c > 0 and B <= 0 (or b = 0), Eq. (CPO-2)."""
 
 DELTA_GRID = (0.1, 0.5, 0.05, 0.01, 0.005, 0.001)
 """The report's grid of delta (Section 4; best 0.05) as its code ran it: bounds on (1/2) x^T H x."""
@@ -87,9 +85,7 @@ DELTA_GRID = (0.1, 0.5, 0.05, 0.01, 0.005, 0.001)
 
 @dataclass(frozen=True)
 class CPOConfig:
-    """Hyperparameters of CPO: the report's (Sections 3.1, 4; its text unless a line names its
-    code) and the paper's."""
-
+    """Hyperparameters of CPO ("the report" in a line: its text, unless the line names its code)."""
     # ---- The report's CPO (Sections 3.1 and 4) ----
     seed: int = 0
     env_id: str = "pppo_lite/CartPoleLeft-v0"
@@ -137,7 +133,6 @@ class CPOConfig:
     # ---- An extension, in neither the report nor the paper: off by default ----
     cost_margin_se: float = 0.0
     """kappa >= 0 of Eq. (CPO-6): step for J[C] + kappa s.e.(J[C]); 0 = plain CPO; typical 0-2."""
-
     fast: bool = True
     """Take the drop-ins of :mod:`pppo_lite.fast.cpo` (same results to float rounding)."""
 
@@ -162,10 +157,9 @@ class CPOConfig:
 
 # ---- The CPO step, Eqs. (CPO-1)-(CPO-4): the closed-form dual --------------------------------
 class CPOStep(NamedTuple):
-    """The solution of Eq. (CPO-1): ``step`` x (the type of g), ``case`` (one of :data:`CASES`),
-    the multipliers ``kl_mult`` (lambda) and ``cost_mult`` (nu; for the recovery step its scale
-    sqrt(2 delta/s)), and the model's ``reward_gain`` = g^T x and ``cost_change`` = b^T x."""
-
+    """The solution of Eq. (CPO-1): ``step`` x (g's type), ``case`` (of :data:`CASES`), ``kl_mult``
+    lambda, ``cost_mult`` nu (recovery: sqrt(2 delta/s)), the model's ``reward_gain`` g^T x and
+    ``cost_change`` b^T x."""
     step: object
     case: str
     kl_mult: float
@@ -174,17 +168,12 @@ class CPOStep(NamedTuple):
     cost_change: float
 
 
-def _dual_value(num: float, slope: float, lam: float, const: float) -> float:
-    """-(1/2)(num/lam + slope lam) + const, with num/0 = 0 for num = 0 and +inf otherwise."""
-    if lam == 0.0:
-        return const if num <= 0.0 else -math.inf
-    return -math.inf if math.isinf(lam) else -0.5 * (num / lam + slope * lam) + const
-
-
-def dual_case(q: float, r: float, s: float, a: float, c: float, delta: float
-              ) -> tuple[str, float, float]:
-    """Return (case, lambda*, nu*) of Eq. (CPO-4) from q, r, s and A = q - r^2/s; lambda and nu
-    are NaN where the case does not use them."""
+def dual_case(q: float, r: float, s: float, a: float, c: float, delta: float) -> tuple:
+    """Return (case, lambda*, nu*) of Eq. (CPO-4) from q, r, s, A = q - r^2/s (NaN if unused)."""
+    def f(num, slope, lam, const):                    # f_a or f_b; num/0 = 0 for num = 0, else inf
+        if lam == 0.0:
+            return const if num <= 0.0 else -math.inf
+        return -math.inf if math.isinf(lam) else -0.5 * (num / lam + slope * lam) + const
     two_delta = 2.0 * delta
     if not s > 0.0:                                   # b = 0: the constraint is c <= 0
         return ("trust_region" if c <= 0 else "recovery"), math.nan, math.nan
@@ -202,23 +191,19 @@ def dual_case(q: float, r: float, s: float, a: float, c: float, delta: float
     best = ("dual_active", -math.inf, math.nan)
     if la is not None:
         lam_a = proj(math.sqrt(a / big_b), *la)
-        best = ("dual_active", _dual_value(a, big_b, lam_a, r * c / s), lam_a)
+        best = ("dual_active", f(a, big_b, lam_a, r * c / s), lam_a)
     if lb is not None:
         lam_b = proj(math.sqrt(q / two_delta), *lb)
-        f_b = _dual_value(q, two_delta, lam_b, 0.0)
+        f_b = f(q, two_delta, lam_b, 0.0)
         if f_b > best[1] or la is None:
             best = ("dual_inactive", f_b, lam_b)
     case, _, lam = best
     return case, lam, (max(0.0, lam * c + r) / s if case == "dual_active" else 0.0)
 
 
-_PARALLEL_TOL = 1e-10
-"""A = q - r^2/s below this share of q is taken as 0: g and b parallel to rounding error (their
-angle in the H^{-1} metric below ~1e-5 rad), where u/lambda below would be noise."""
-
-
-def assemble_step(g, b, v, w, c: float, delta: float) -> CPOStep:
-    """Return the CPOStep of Eqs. (CPO-2)-(CPO-4) from g, b, v = H^{-1} g and w = H^{-1} b."""
+def assemble_step(g, b, v, w, c: float, delta: float, parallel_tol: float = 1e-10) -> CPOStep:
+    """Return the CPOStep of Eqs. (CPO-2)-(CPO-4) from g, b, v = H^{-1} g and w = H^{-1} b; A = q -
+    r^2/s below ``parallel_tol`` q is 0 (g, b parallel to rounding: u/lambda would be noise)."""
     dot = (lambda x, y: float(x.double() @ y.double())) if isinstance(g, torch.Tensor) \
         else (lambda x, y: float(np.dot(x, y)))
     # r is taken as b.v (not g.w; equal for an exact solve): then b.u = 0 exactly below, so a
@@ -228,7 +213,7 @@ def assemble_step(g, b, v, w, c: float, delta: float) -> CPOStep:
     if s > 0:
         u = v - (r / s) * w                           # H^{-1} (g - (r/s) b), H-orthogonal to w
         a = max(dot(g - (r / s) * b, u), 0.0)         # A = q - r^2/s, without the cancellation
-        if a <= _PARALLEL_TOL * q:
+        if a <= parallel_tol * q:
             u, a = u * 0.0, 0.0
     case, lam, nu = dual_case(q, r, s, a, c, delta)
     zero = v * 0.0
@@ -247,10 +232,9 @@ def assemble_step(g, b, v, w, c: float, delta: float) -> CPOStep:
 
 
 def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
-    """Return the exact solution of Eq. (CPO-1) for an explicit matrix H: the closed form of
-    Eqs. (CPO-2)-(CPO-4) (Achiam et al. 2017, Appendix 10.2). ``g``, ``b``: (n,) numpy arrays or
-    torch tensors of one kind; ``c`` = J[C] - C_max; ``delta`` > 0; ``H``: (n, n) of g's kind, the
-    damped Fisher matrix (symmetric positive definite). The step has g's type and dtype."""
+    """Return the exact solution of Eq. (CPO-1) for an explicit H by the closed form (the paper's
+    Appendix 10.2). ``g``, ``b``: (n,), numpy arrays or torch tensors; ``c`` = J[C] - C_max;
+    ``delta`` > 0; ``H``: (n, n), the damped Fisher matrix, of g's kind; x keeps g's type, dtype."""
     core.check_trust_region_problem(g, b, c, delta)
     v, w = core.spd_solve(H, g, b)                    # H^{-1} g, H^{-1} b by Cholesky
     return assemble_step(g, b, v, w, float(c), float(delta))
@@ -259,24 +243,22 @@ def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
 def solve_dual_hvp(g: torch.Tensor, b: torch.Tensor, c: float, delta: float,
                    hvp: Callable[[torch.Tensor], torch.Tensor], cg_iters: int = 10,
                    cg_tol: float = 1e-10) -> CPOStep:
-    """Return the solution of Eq. (CPO-1) from products v -> H v only (steps 4-5): the closed
-    form of :func:`solve_dual` with H^{-1} g and H^{-1} b by :func:`conjugate_gradient`
-    (``cg_iters`` iterations at most). With n iterations it is :func:`solve_dual` to rounding."""
+    """Return the solution of Eq. (CPO-1) from products v -> H v (steps 4-5): the closed form with
+    H^{-1} g, H^{-1} b by conjugate gradient, ``cg_iters`` steps at most (exact at n steps)."""
     core.check_trust_region_problem(g, b, c, delta)
     if not isinstance(g, torch.Tensor):
         raise TypeError("solve_dual_hvp works on torch tensors")
-    v = conjugate_gradient(hvp, g, iters=cg_iters, tol=cg_tol)
-    w = conjugate_gradient(hvp, b, iters=cg_iters, tol=cg_tol) if bool((b != 0).any()) \
+    v = core.conjugate_gradient(hvp, g, iters=cg_iters, tol=cg_tol)
+    w = core.conjugate_gradient(hvp, b, iters=cg_iters, tol=cg_tol) if bool((b != 0).any()) \
         else torch.zeros_like(b)
     return assemble_step(g, b, v, w, float(c), float(delta))
 
 
 # ---- The line search (step 6), the surrogates (Eq. CPO-5) and the cost bound (Eq. CPO-6) ----
 class LineSearchResult(NamedTuple):
-    """Outcome of :func:`line_search`: ``accepted``; ``scale`` = beta^j of the accepted step
-    (0.0 if none); ``n_backtracks`` = j (``max_backtracks`` if none); the measured ``kl``,
-    ``reward_change`` (dL_R) and ``cost_change`` (dL_C) of the accepted step (zeros if none)."""
-
+    """Outcome of :func:`line_search`: ``accepted``, ``scale`` = beta^j, ``n_backtracks`` = j and
+    the step's measured ``kl``, ``reward_change`` (dL_R), ``cost_change`` (dL_C); when no step
+    passes: scale 0, ``max_backtracks`` and zeros."""
     accepted: bool
     scale: float
     n_backtracks: int
@@ -289,13 +271,11 @@ def line_search(evaluate: Callable[[float], tuple[float, float, float]], c: floa
                 backtrack_coeff: float = 0.8, max_backtracks: int = 10) -> LineSearchResult:
     """Return the first acceptable step theta_k + beta^j x, j = 0, 1, ..., max_backtracks - 1.
 
-    ``evaluate(scale)`` puts the policy at theta_k + scale x and returns the measured ``(kl,
-    reward_change, cost_change)``: the mean KL(pi_k || pi_theta) and the changes of L_R and L_C
-    (Eq. CPO-5). A step is accepted when ``kl <= delta`` (the trust region is only a quadratic
-    model of the KL), ``c + cost_change <= max(c, 0)`` (the linearised constraint when pi_k is
-    feasible, a cost decrease when it is not: a shortened step cannot reach the plane then) and,
-    when c <= 0, ``reward_change > 0``. Non-finite measurements reject the step.
-    """
+    ``evaluate(scale)`` puts the policy at theta_k + scale x and returns its measured ``(kl,
+    reward_change, cost_change)``: mean KL(pi_k || pi_theta), dL_R, dL_C (Eq. CPO-5). Accepted
+    when ``kl <= delta`` (the trust region only models the KL), ``c + cost_change <= max(c, 0)``
+    (the linearised constraint if pi_k is feasible, else a cost decrease: a shortened step cannot
+    reach the plane then) and, if c <= 0, ``reward_change > 0``; non-finite values reject it."""
     core.check_positive("delta", delta)
     if not 0 < backtrack_coeff < 1:
         raise ValueError(f"backtrack_coeff must lie in (0, 1), got {backtrack_coeff!r}")
@@ -313,16 +293,14 @@ def cpo_surrogates(logp: torch.Tensor, logp_old: torch.Tensor, adv_rew: torch.Te
                    adv_cost: torch.Tensor, weight: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Return (L_R, L_C) of Eq. (CPO-5): sum_i weight_i rho_i A_i, rho_i = exp(logp_i - logp_old_i),
-    all (B,) over the batch's valid steps; with weight_i = gamma^t_i / N_episodes,
-    grad L_C(theta_k) = grad J[C], on the scale of c."""
+    all (B,) over the batch's valid steps; weight_i = gamma^t_i / N_episodes gives grad J[C]."""
     if not (logp.shape == logp_old.shape == adv_rew.shape == adv_cost.shape == weight.shape):
         raise ValueError("logp, logp_old, adv_rew, adv_cost and weight must have one shape")
     ratio = torch.exp(logp - logp_old.detach())
     return (weight * ratio * adv_rew).sum(), (weight * ratio * adv_cost).sum()
 
 
-def cost_bound(ep_disc_cost: np.ndarray, cost_limit: float, kappa: float
-               ) -> tuple[float, float, float]:
+def cost_bound(ep_disc_cost: np.ndarray, cost_limit: float, kappa: float) -> tuple:
     """Return (c, s.e., c_step): c = J[C] - C_max from the episodes' discounted cost returns,
     the standard error of J[C], and c_step = c + kappa s.e. (Eq. CPO-6)."""
     n_ep = len(ep_disc_cost)
@@ -338,7 +316,7 @@ def episode_weights(batch: core.Batch, gamma: float) -> torch.Tensor:
     return torch.as_tensor(disc[batch.valid] / len(batch.ep_return), dtype=torch.float32)
 
 
-# ---- One CPO update (steps 3-6), the critics' GAE (step 2) and training ----------------------
+# ---- One CPO update (steps 3-6) and training -------------------------------------------------
 def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew: torch.Tensor,
                adv_cost: torch.Tensor, weight: torch.Tensor, c: float, delta: float,
                damping: float = 0.01, cg_iters: int = 10, backtrack_coeff: float = 0.8,
@@ -346,24 +324,23 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """Take one CPO step on ``policy`` in place (steps 3-6); return its diagnostics.
 
     ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost``, ``weight`` (B,): the batch's valid
-    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast``: :mod:`pppo_lite.fast.cpo`'s
-    drop-ins. Diagnostics: ``case`` (index into :data:`CASES`), ``kl_mult``, ``cost_mult``,
-    ``kl_model`` ((1/2) x^T H x), ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, the
-    accepted step's model ``reward_gain_pred``, ``cost_change_pred`` (g^T x, b^T x) and measured
-    ``surr_reward_change``, ``surr_cost_change`` (dL_R, dL_C), ``g_norm``, ``b_norm``."""
+    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast``: :mod:`pppo_lite.fast.cpo`.
+    Diagnostics: ``case`` (index into :data:`CASES`), ``kl_mult``, ``cost_mult``, ``kl_model``
+    ((1/2) x^T H x), ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, and of the accepted
+    step g^T x, b^T x (``reward_gain_pred``, ``cost_change_pred``), the measured dL_R, dL_C
+    (``surr_reward_change``, ``surr_cost_change``), ``g_norm``, ``b_norm``."""
     params = [p for p in policy.parameters() if p.requires_grad]
-    theta_k = flat_params(policy)
+    theta_k = core.flat_params(policy)
     impl = fast_cpo if fast else core
     dist_k, logp = impl.dist_and_logp(policy, obs, act)             # pi_k
     dist_k, logp_old = core.detach_dist(dist_k), logp.detach()
     surr_rew, surr_cost = cpo_surrogates(logp, logp_old, adv_rew, adv_cost, weight)  # Eq. CPO-5
     core.check_finite("reward surrogate", surr_rew, iteration)
     core.check_finite("cost surrogate", surr_cost, iteration)
-    g = flat_grad(surr_rew, params, retain_graph=True)             # step 3: g = grad L_R
-    b = flat_grad(surr_cost, params)                               #         b = grad L_C
+    g = core.flat_grad(surr_rew, params, retain_graph=True)        # step 3: g = grad L_R
+    b = core.flat_grad(surr_cost, params)                          #         b = grad L_C
     core.check_finite("reward gradient g", g, iteration)
     core.check_finite("cost gradient b", b, iteration)
-
     fvp = impl.fisher_product(policy, obs, damping)                 # v -> (H + damping I) v
     sol = solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters)   # steps 4-5
     x = sol.step
@@ -371,15 +348,14 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     r0, c0 = float(surr_rew.detach()), float(surr_cost.detach())
 
     def evaluate(scale: float):                       # the policy at theta_k + scale x
-        set_flat_params(policy, theta_k + scale * x)
+        core.set_flat_params(policy, theta_k + scale * x)
         with torch.no_grad():
             logp_new, kl = impl.logp_and_kl(policy, obs, act, dist_k)
             kl = core.check_finite("KL", kl.mean(), iteration)
             sr, sc = cpo_surrogates(logp_new, logp_old, adv_rew, adv_cost, weight)
         return float(kl), float(sr) - r0, float(sc) - c0
-
     res = line_search(evaluate, float(c), float(delta), backtrack_coeff, max_backtracks)  # step 6
-    set_flat_params(policy, theta_k + res.scale * x)
+    core.set_flat_params(policy, theta_k + res.scale * x)
     return {"case": CASES.index(sol.case), "kl_mult": sol.kl_mult, "cost_mult": sol.cost_mult,
             "kl_model": kl_model, "step_kl": res.kl, "ls_steps": res.n_backtracks,
             "accepted": float(res.accepted), "step_scale": res.scale,
