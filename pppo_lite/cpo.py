@@ -49,9 +49,8 @@ Pseudocode (one iteration of :func:`train`; steps 3-6 are :func:`cpo_update`)
 6. Backtracking line search on theta_k + beta^j x (:func:`line_search`); theta_k if none passes.
 7. Fit both critics on the batch's GAE targets (:class:`pppo_lite.core.ValueCritics`).
 
-``CPOConfig.fast`` (default) swaps :mod:`pppo_lite.fast.cpo` in for core's pieces in steps 2, 4
-and 7. :mod:`pppo_lite.cpo_reference` solves Eq. (CPO-1) by cvxpy as the report did (Appendix B:
-"it required learning pycvx"): the tests and chapter 5 hold :func:`solve_dual` to it.
+``CPOConfig.fast`` takes :mod:`pppo_lite.fast.cpo` in steps 2, 4, 7. :mod:`pppo_lite.cpo_reference`
+solves Eq. (CPO-1) by cvxpy as the report's code did: what tests and chapter 5 check us against.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, Constrained Policy Optimization, ICML 2017
 (arXiv:1705.10528). J. Schulman et al., Trust Region Policy Optimization, ICML 2015; GAE, ICLR 2016.
@@ -133,6 +132,7 @@ class CPOConfig:
     # ---- An extension, in neither the report nor the paper: off by default ----
     cost_margin_se: float = 0.0
     """kappa >= 0 of Eq. (CPO-6): step for J[C] + kappa s.e.(J[C]); 0 = plain CPO; typical 0-2."""
+    # ---- Not a hyperparameter: which implementation of the same numbers runs ----
     fast: bool = True
     """Take the drop-ins of :mod:`pppo_lite.fast.cpo` (same results to float rounding)."""
 
