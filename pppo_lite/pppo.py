@@ -281,8 +281,7 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
 def policy_at(agent: PPPOAgent, data: BatchTensors):
     """Return pi_theta over the batch's states, detached: log pi(.|s) or (mu, log sigma)."""
     with torch.no_grad():
-        dist = core.policy_dist_params(agent.policy, data.obs)
-    return tuple(d.detach() for d in dist) if isinstance(dist, tuple) else dist.detach()
+        return core.detach_dist(core.policy_dist_params(agent.policy, data.obs))
 
 
 def cost_grad(agent: PPPOAgent, data: BatchTensors) -> torch.Tensor:
