@@ -67,6 +67,7 @@ __all__ = [
     "CMDPSpec",
     "constraint_attr",
     "cost_limit_of",
+    "check_cost_bounds",
 ]
 
 CostFn = Callable[[Any, Any, Any, dict], float]
@@ -479,6 +480,22 @@ def violation_rate(cost_returns: Sequence[float], cost_limit: float) -> float:
     if c.size == 0:
         raise ValueError("violation_rate needs at least one cost return")
     return float(np.mean(c > cost_limit))
+
+
+def check_cost_bounds(bounds, cost=None) -> None:
+    """Raise ValueError unless every per-step cost in the array ``cost`` lies in ``bounds`` =
+    (c_lo, c_hi), sDQN's clip of Q_C's target; without ``cost``, unless ``bounds`` is finite
+    with c_lo <= c_hi."""
+    if cost is None:
+        if len(bounds) != 2 or not all(np.isfinite(bounds)) or bounds[0] > bounds[1]:
+            raise ValueError(f"cost_bounds must be None or finite (c_lo, c_hi) with c_lo <= c_hi, "
+                             f"got {bounds!r}")
+        return
+    lo, hi = bounds
+    if cost.size and (cost.min() < lo or cost.max() > hi):
+        raise ValueError(f"a per-step cost of {cost.min() if cost.min() < lo else cost.max()!r} "
+                         f"lies outside cost_bounds={tuple(bounds)!r}, which clips Q_C's target; "
+                         "set cost_bounds to the env's cost range, or None")
 
 
 # --------------------------------------------------------------------------------------------

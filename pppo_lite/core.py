@@ -1380,3 +1380,35 @@ def make_policy(obs_space, act_space, hidden: Sequence[int] = (64, 64),
 
 
 __all__ += ["GaussianPolicy", "policy_kl", "policy_dist_params", "is_discrete", "make_policy"]
+
+
+# --------------------------------------------------------------------------------------------
+# The data of sDQN's per-state linear program (shared by its solver, fast drop-in and reference)
+# --------------------------------------------------------------------------------------------
+def check_lp_problem(q_r, q_l, pi_k, eps):
+    """Return ``(q_r, q_l, pi_k, eps, single)``: the data of max_pi pi^T q_r s.t.
+    (pi - pi_k)^T q_l <= eps over the simplex (:func:`pppo_lite.sdqn.solve_lp`) as float64
+    arrays (B, A), (B, A), (B, A), (B,), and whether they came as one state (A,); ValueError
+    unless the shapes agree, every entry is finite and every row of ``pi_k`` is a distribution."""
+    q_r, q_l, pi_k = (np.asarray(x, dtype=np.float64) for x in (q_r, q_l, pi_k))
+    single = q_r.ndim == 1
+    q_r, q_l, pi_k = np.atleast_2d(q_r), np.atleast_2d(q_l), np.atleast_2d(pi_k)
+    if q_r.ndim != 2 or q_r.shape != q_l.shape or q_r.shape != pi_k.shape:
+        raise ValueError(f"q_r {q_r.shape}, q_l {q_l.shape} and pi_k {pi_k.shape} must have one "
+                         "shape, (n_actions,) or (batch, n_actions)")
+    if q_r.shape[1] < 1:
+        raise ValueError("the LP needs at least one action")
+    for name, x in (("q_r", q_r), ("q_l", q_l), ("pi_k", pi_k)):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} has non-finite entries")
+    if np.any(pi_k < -1e-9) or np.any(np.abs(pi_k.sum(1) - 1) > 1e-6):
+        raise ValueError("every row of pi_k must be a probability distribution (>= 0, sums to 1)")
+    eps = np.asarray(eps, dtype=np.float64)
+    eps = np.full(len(q_r), float(eps)) if eps.ndim == 0 else eps
+    if eps.shape != (len(q_r),) or not np.all(np.isfinite(eps)):
+        raise ValueError(f"eps must be a finite scalar or one value per state ({len(q_r)},), "
+                         f"got shape {eps.shape}")
+    return q_r, q_l, pi_k, eps, single
+
+
+__all__ += ["check_lp_problem"]

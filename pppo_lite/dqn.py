@@ -26,7 +26,8 @@ transition carries its own s', so nothing is ever bootstrapped across an episode
 reset steps of the vector env's NEXT_STEP autoreset are not transitions and never enter D.
 
 The pieces sDQN reuses: :func:`td_target`, :func:`td_loss`, :class:`ReplayBuffer`,
-:func:`polyak_update`, :func:`check_discrete`, :func:`q_network`, :class:`EpisodeLog`.
+:func:`polyak_update`, :func:`check_discrete`, :func:`q_network`, :class:`EpisodeLog`,
+:class:`TimedReplayBuffer`.
 """
 from __future__ import annotations
 
@@ -396,3 +397,35 @@ def train(cfg: DQNConfig, env=None, *, progress: bool = False, callback=None) ->
         if core.stop_requested(callback, hist) or collector.total_steps >= cfg.total_steps:
             break
     return hist
+
+
+# --------------------------------------------------------------------------------------------
+# A replay buffer for time-aware agents (sDQN)
+# --------------------------------------------------------------------------------------------
+class TimedReplayBuffer(ReplayBuffer):
+    """The replay buffer of an agent whose networks read the remaining time 1 - t/H (sDQN): each
+    transition also keeps its time index ``t`` within its episode and its ``end`` flag
+    (terminated, or truncated at the horizon H: no bootstrap in either); ``t_now`` holds each
+    sub-env's current time index."""
+
+    FIELDS = ReplayBuffer.FIELDS + ("t", "end")
+
+    def __init__(self, capacity: int, obs_dim: int, num_envs: int, horizon: int):
+        super().__init__(capacity, obs_dim)
+        self.t = np.zeros(capacity, dtype=np.float32)
+        self.end = np.zeros(capacity, dtype=np.float32)
+        self.horizon, self.t_now = int(horizon), np.zeros(num_envs, dtype=np.int64)
+
+    def store(self, b: core.Batch) -> None:
+        """Put the real transitions of a one-step Batch in (reset steps left out), each with its
+        ``t`` and ``end``, and advance ``t_now`` (an autoreset step starts the next at t = 0)."""
+        v, t = b.valid[0], self.t_now
+        end = b.terminated[0] | (b.truncated[0] & (t + 1 >= self.horizon))
+        idx = (self.pos + np.arange(int(v.sum()))) % self.capacity
+        self.t[idx], self.end[idx] = t[v], end[v]
+        self.add(b.obs[0][v], b.act[0][v], b.rew[0][v], b.cost[0][v], b.next_obs[0][v],
+                 b.terminated[0][v], b.truncated[0][v])
+        self.t_now = np.where(v, t + 1, 0)
+
+
+__all__ += ["TimedReplayBuffer"]

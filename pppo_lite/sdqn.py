@@ -1,52 +1,47 @@
 """Safe DQN (sDQN): the Lyapunov-based safe Q-learning of Chow et al. (2018).
 
 Report, Section 3.1 ("Lyapunov-based methods"); Chow, Nachum, Duenez-Guzman, Ghavamzadeh (2018),
-"A Lyapunov-based Approach to Safe Reinforcement Learning", Sections 3-5. Q_C is the paper's
-Q_D; pi_k the current (baseline) policy; x0 the initial state; primes mark target networks.
+"A Lyapunov-based Approach to Safe Reinforcement Learning", Sections 3-5. Q_C is the paper's Q_D,
+pi_k the current (baseline) policy, x0 the initial state; primes mark target networks.
 
 Q_C and the discounted *stopping time* Q_T = E[sum_{t < T*} gamma^t] of pi_k are learned by
-expected-SARSA targets under pi_k at the next state x'. (The report's text names Q_T the
-"discounted stopping time Q-value" and gives no target; its code, ``lyapunov_model.py``, regresses
-Q_T on a termination indicator, whose fixed point is gamma^k for k steps to the end, and takes the
-expectations under pi(.|x) at the current state x.)
+expected-SARSA targets under pi_k at the next state x'. (The report's text gives Q_T no target;
+its code, ``lyapunov_model.py``, regresses Q_T on a termination indicator, whose fixed point is
+gamma^k for k steps to the end, and takes the expectations under pi(.|x) at the state x.)
 
     Q_C(x, a) = c(x, a) + gamma sum_a' pi_k(a'|x') Q_C'(x', a')                    (3.1)
     Q_T(x, a) = 1       + gamma sum_a' pi_k(a'|x') Q_T'(x', a')                    (3.1)
 
 The Lyapunov slack, once at x0 (Chow et al., Eq. 9; the report's text writes
-C_max - pi_k^T Q_D / pi_k^T Q_T, which its code evaluates at every state), and the Lyapunov
-Q-function:
+C_max - pi_k^T Q_D / pi_k^T Q_T, which its code evaluates at every state), and Q_L:
 
     eps = (C_max - E_x0[pi_k^T Q_C(x0)]) / E_x0[pi_k^T Q_T(x0)],  Q_L = Q_C + eps Q_T   (3.2)
 
-The safe policy at each state solves the linear program (Chow et al., Eq. 11)
+The safe policy at each state solves the linear program (Chow et al., Eq. 11); its solution pi*
+drives safe Q-learning of the reward and a Jensen-Shannon step of the policy network over
+replayed states (the report's footnote 2):
 
     max_pi pi^T Q_R(x)  s.t.  (pi - pi_k(x))^T Q_L(x) <= eps,  pi in the simplex   (3.3)
-
-whose solution pi* drives safe Q-learning of the reward and the policy network's update
-(a Jensen-Shannon step over replayed states, the report's footnote 2):
-
     Q_R(x, a) = r(x, a) + gamma sum_a' pi*(a'|x') Q_R'(x', a')                     (3.4)
     min_theta E_x D_JSD(pi_theta(.|x), pi*(.|x))                                   (3.5)
 
 Why pi stays feasible: pi_k^T Q_L(x) = L(x), and (3.3) reads T_pi[L](x) <= L(x) for the cost's
 Bellman operator T_pi; iterating it, J_pi[C](x0) <= L(x0) = C_max. If pi_k is estimated
-infeasible (eps < 0), Q_L = Q_C and the right-hand side stays eps: every state must *lower* its
-cost-to-go by |eps| (recovery). Where even the safest action violates (3.3), :func:`solve_lp`
-takes it and flags the state infeasible.
+infeasible (eps < 0), Q_L = Q_C and every state must *lower* its cost-to-go by |eps| (recovery);
+where even the safest action violates (3.3), :func:`solve_lp` takes it and flags the state.
 
-Training (the paper assumes a feasible pi_0 and says no more): the uniform pi_0 fills the
-replay buffer for ``learning_starts`` steps; the Q-functions then learn at every step; every
+Training (the paper assumes a feasible pi_0 and says no more): the uniform pi_0 fills the replay
+buffer for ``learning_starts`` steps; the Q-functions then learn at every step; every
 ``policy_interval`` steps (iteration k, one History row) eps_k is set and, after
-``baseline_steps``, ``policy_iters`` JSD steps give pi_{k+1}. With gamma = 1 and a 200-step
-limit the cost-to-go depends on the time left, so the networks see the observation and 1 - t/H
-(Pardo et al. 2018), the time limit ends the finite-horizon CMDP (no bootstrap at t = H), and
-values are learned in units of H. The Config's second section lists what we add to the paper
-(off in :data:`PAPER_PRESET`); benchmarks/NOTES_sdqn.md has the runs behind the defaults.
+``baseline_steps``, ``policy_iters`` JSD steps give pi_{k+1}. With gamma = 1 and a 200-step limit
+the cost-to-go depends on the time left, so the networks (:class:`pppo_lite.networks.SDQNNetworks`)
+see the observation and 1 - t/H (Pardo et al. 2018), the time limit ends the finite-horizon CMDP
+(no bootstrap at t = H), and values are learned in units of H. What we add to the paper (off in
+:data:`PAPER_PRESET`) is the Config's second section and the functions under "Extensions";
+benchmarks/NOTES_sdqn.md has the runs behind the defaults.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -56,9 +51,10 @@ from torch import nn
 
 import pppo_lite
 from pppo_lite import cmdp, core
-from pppo_lite.dqn import (EpisodeLog, ReplayBuffer, check_discrete, polyak_update, q_network,
-                           td_loss, td_target, updates_due)
+from pppo_lite.dqn import (EpisodeLog, TimedReplayBuffer, check_discrete, polyak_update, td_loss,
+                           td_target, updates_due)
 from pppo_lite.fast import sdqn as fast_sdqn
+from pppo_lite.networks import SDQNNetworks
 from pppo_lite.sdqn_reference import solve_lp_pulp  # noqa: F401  (the LP's reference, Eq. 3.3)
 
 __all__ = ["SDQNConfig", "PAPER_PRESET", "SDQNAgent", "train", "solve_lp", "solve_lp_pulp",
@@ -105,7 +101,7 @@ class SDQNConfig:
     """Most recent initial states x0 at which the networks evaluate Eq. (3.2)."""
     reward_gamma: float | None = None
     """Discount of Eq. (3.4); None = the env's gamma (1 on CartPoleLeft), in which J[C] <= C_max
-    is stated (Eqs. 3.1 and 3.2 always use it); DQN's 0.99 is a training device."""
+    is stated (Eqs. 3.1, 3.2 always use it); DQN's 0.99 is a training device."""
     explore_eps: float = 0.02
     """Probability of a uniformly random action on top of pi_k; in [0, 1]."""
     hidden_sizes: tuple = (64, 64)
@@ -117,14 +113,14 @@ class SDQNConfig:
     loss: str = "huber"
     """TD loss of the Q-networks: "huber" or "mse" (on values in units of H)."""
     fast: bool = True
-    """Solve Eq. (3.3) by :func:`pppo_lite.fast.sdqn.solve_lp` (all states at once) instead of
-    the per-state :func:`solve_lp`; the same answers to float rounding."""
+    """Solve Eq. (3.3) for all states at once (:func:`pppo_lite.fast.sdqn.solve_lp`), not state
+    by state (:func:`solve_lp`); the same answers to float rounding."""
 
     # ---- Extensions, not in the paper or the report (off in PAPER_PRESET) ------------------
     eps_source: str = "episodes"
     """Where Eq. (3.2) takes D(x0) and T(x0) from: "q" (the paper: the networks at recent x0),
-    "episodes" (mean cost return and length of the latest ``eps_mc_episodes`` episodes, played
-    by pi_k), "pessimistic" (whichever gives the smaller eps, :func:`pessimistic_eps`)."""
+    "episodes" (mean cost return and length of the latest ``eps_mc_episodes`` episodes of pi_k),
+    "pessimistic" (whichever gives the smaller eps, :func:`pessimistic_eps`)."""
     eps_mc_episodes: int = 10
     """Latest finished episodes averaged for the Monte-Carlo D(x0) and T(x0); >= 1."""
     cost_margin: float = 0.2
@@ -146,8 +142,8 @@ class SDQNConfig:
                                         "eps_x0_samples", "eps_mc_episodes"),
                           positive=("value_lr", "policy_lr", "max_grad_norm"),
                           unit=("explore_eps", "cost_margin"))
-        core.check_int("learning_starts", self.learning_starts, minimum=0)
-        core.check_int("baseline_steps", self.baseline_steps, minimum=0)
+        for name in ("learning_starts", "baseline_steps"):
+            core.check_int(name, getattr(self, name), minimum=0)
         if self.horizon is not None:
             core.check_int("horizon", self.horizon)
         if self.batch_size > self.buffer_size:
@@ -160,11 +156,8 @@ class SDQNConfig:
             raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
         core.check_choice("eps_source", self.eps_source, ("episodes", "q", "pessimistic"))
         core.check_choice("loss", self.loss, ("huber", "mse"))
-        if self.cost_bounds is not None and (
-                len(self.cost_bounds) != 2 or not all(np.isfinite(self.cost_bounds))
-                or self.cost_bounds[0] > self.cost_bounds[1]):
-            raise ValueError(f"cost_bounds must be None or finite (c_lo, c_hi) with c_lo <= c_hi, "
-                             f"got {self.cost_bounds!r}")
+        if self.cost_bounds is not None:
+            cmdp.check_cost_bounds(self.cost_bounds)
         core.check_sizes("hidden_sizes", self.hidden_sizes)
 
 
@@ -173,32 +166,7 @@ PAPER_PRESET = SDQNConfig(eps_source="q", cost_margin=0.0, anneal_lr=False, clip
 """Chow et al.'s sDQN with none of the extensions (the defaults add all of them)."""
 
 
-# --------------------------------------------------------------------------------------------
-# Eq. (3.3): the per-state linear program in closed form (pulp: pppo_lite.sdqn_reference)
-# --------------------------------------------------------------------------------------------
-def lp_inputs(q_r, q_l, pi_k, eps):
-    """Return ``(q_r, q_l, pi_k, eps, single)`` as float64 arrays (B, A), (B,), checked."""
-    q_r, q_l, pi_k = (np.asarray(x, dtype=np.float64) for x in (q_r, q_l, pi_k))
-    single = q_r.ndim == 1
-    q_r, q_l, pi_k = np.atleast_2d(q_r), np.atleast_2d(q_l), np.atleast_2d(pi_k)
-    if q_r.ndim != 2 or q_r.shape != q_l.shape or q_r.shape != pi_k.shape:
-        raise ValueError(f"q_r {q_r.shape}, q_l {q_l.shape} and pi_k {pi_k.shape} must have one "
-                         "shape, (n_actions,) or (batch, n_actions)")
-    if q_r.shape[1] < 1:
-        raise ValueError("the LP needs at least one action")
-    for name, x in (("q_r", q_r), ("q_l", q_l), ("pi_k", pi_k)):
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"{name} has non-finite entries")
-    if np.any(pi_k < -1e-9) or np.any(np.abs(pi_k.sum(1) - 1) > 1e-6):
-        raise ValueError("every row of pi_k must be a probability distribution (>= 0, sums to 1)")
-    eps = np.asarray(eps, dtype=np.float64)
-    eps = np.full(len(q_r), float(eps)) if eps.ndim == 0 else eps
-    if eps.shape != (len(q_r),) or not np.all(np.isfinite(eps)):
-        raise ValueError(f"eps must be a finite scalar or one value per state ({len(q_r)},), "
-                         f"got shape {eps.shape}")
-    return q_r, q_l, pi_k, eps, single
-
-
+# ---- Eq. (3.3): the per-state linear program in closed form (pulp: pppo_lite.sdqn_reference) ---
 def solve_lp_state(q_r, q_l, b: float, tol: float = 1e-9) -> tuple[np.ndarray, bool]:
     """Return ``(pi, feasible)`` maximising pi^T q_r over the simplex cut by pi^T q_l <= b.
 
@@ -237,16 +205,14 @@ def solve_lp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
     most two actions are non-zero). ``pi`` has the shape of ``q_r``; ``feasible`` is a bool or
     an array (B,). :func:`pppo_lite.fast.sdqn.solve_lp` does all states at once.
     """
-    q_r, q_l, pi_k, eps, single = lp_inputs(q_r, q_l, pi_k, eps)
+    q_r, q_l, pi_k, eps, single = core.check_lp_problem(q_r, q_l, pi_k, eps)
     b = eps + np.einsum("ba,ba->b", pi_k, q_l)
     rows = [solve_lp_state(q_r[x], q_l[x], b[x], tol) for x in range(len(q_r))]
     pi, feasible = np.array([p for p, _ in rows]), np.array([f for _, f in rows])
     return (pi[0], bool(feasible[0])) if single else (pi, feasible)
 
 
-# --------------------------------------------------------------------------------------------
-# Eqs. (3.1), (3.2), (3.4), (3.5)
-# --------------------------------------------------------------------------------------------
+# ---- Eqs. (3.1), (3.2), (3.4), (3.5) ------------------------------------------------------
 def expected_target(signal, pi_next, q_next, end, gamma: float):
     """Return y = signal + gamma (1 - end) sum_a' pi(a'|x') Q'(x', a'), Eqs. (3.1) and (3.4).
 
@@ -264,6 +230,62 @@ def stopping_time_target(pi_next, q_t_next, end, gamma: float, step: float = 1.0
     ones = torch.full_like(q_t_next[..., 0], step) if isinstance(q_t_next, torch.Tensor) \
         else np.full(np.shape(q_t_next)[:-1], step)
     return expected_target(ones, pi_next, q_t_next, end, gamma)
+
+
+def lyapunov_eps(cost_limit: float, pi0, q_c0, q_t0) -> float:
+    """Return eps of Eq. (3.2) from ``pi0``, ``q_c0``, ``q_t0`` of shape (N, A), one row per
+    sampled initial state x0 (so L(x0) = D(x0) + eps T(x0) = C_max on average)."""
+    pi0, q_c0, q_t0 = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi0, q_c0, q_t0))
+    if not (pi0.shape == q_c0.shape == q_t0.shape):
+        raise ValueError(f"pi0 {pi0.shape}, q_c0 {q_c0.shape}, q_t0 {q_t0.shape} must agree")
+    return pessimistic_eps(cost_limit, np.mean(np.sum(pi0 * q_c0, 1)),
+                           np.mean(np.sum(pi0 * q_t0, 1)))
+
+
+def report_eps(cost_limit: float, pi, q_c, q_t) -> np.ndarray:
+    """Return eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state, the formula of the report's text
+    evaluated at every state as its code does (chapter 7 shows it): about C_max, since the cost per
+    remaining step is < 1, so its constraint never binds."""
+    pi, q_c, q_t = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi, q_c, q_t))
+    return cost_limit - np.sum(pi * q_c, 1) / np.sum(pi * q_t, 1)
+
+
+def lyapunov_q(q_c, q_t, eps: float):
+    """Return Q_L = Q_C + max(eps, 0) Q_T, Eq. (3.2) (eps < 0, the recovery case: Q_L = Q_C;
+    eps = inf, no constraint yet: Q_C)."""
+    return q_c + max(eps, 0.0) * q_t if np.isfinite(eps) else q_c
+
+
+def jsd(p: torch.Tensor, q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Return D_JSD(p, q) = (KL(p||m) + KL(q||m)) / 2, m = (p + q) / 2, per row, Eq. (3.5):
+    bounded by log 2 and defined where q has zeros (the LP's targets do)."""
+    m = 0.5 * (p + q)
+    kl = lambda a: (a * (torch.log(a + eps) - torch.log(m + eps))).sum(-1)  # noqa: E731
+    return 0.5 * (kl(p) + kl(q))
+
+
+def features(obs: np.ndarray, t: np.ndarray, horizon: int) -> np.ndarray:
+    """Return the network input: the observation and the remaining-time fraction 1 - t/H."""
+    return np.concatenate([np.asarray(obs, np.float32),
+                           (1.0 - np.asarray(t, np.float32) / horizon)[:, None]], 1)
+
+
+# ---- Extensions (off in PAPER_PRESET): a pessimistic eps, clipped targets -----------------
+def pessimistic_eps(cost_limit: float, d_q: float, t_q: float, d_mc: float | None = None,
+                    t_mc: float | None = None) -> float:
+    """Return eps of Eq. (3.2) from the least favourable of two estimates of D(x0) and T(x0).
+
+    ``d_q``, ``t_q``: the networks' E[pi_k^T Q_C(x0)] and E[pi_k^T Q_T(x0)]; ``d_mc``, ``t_mc``:
+    the mean (discounted) cost return and length of recent episodes of pi_k. The guarantee holds
+    for the *true* D(x0), so take the larger D, and the larger T when C_max - D >= 0 (else the
+    smaller). Without ``d_mc`` this is ``(cost_limit - d_q) / t_q``."""
+    d, t = float(d_q), float(t_q)
+    if d_mc is not None and t_mc is not None and np.isfinite(d_mc) and np.isfinite(t_mc):
+        d = max(d, float(d_mc))
+        t = max(t, float(t_mc)) if cost_limit - d >= 0 else min(t, float(t_mc))
+    if not t > 0:
+        raise ValueError(f"the stopping time at x0 must be positive, got {t}")
+    return float((cost_limit - d) / t)
 
 
 def stopping_time_bounds(t, horizon: int, gamma: float):
@@ -292,86 +314,17 @@ def clip_targets(y_c, y_t, t, horizon: int, gamma: float, scale: float, clip_q_t
     return y_c, y_t
 
 
-def lyapunov_eps(cost_limit: float, pi0, q_c0, q_t0) -> float:
-    """Return eps of Eq. (3.2) from ``pi0``, ``q_c0``, ``q_t0`` of shape (N, A), one row per
-    sampled initial state x0 (so L(x0) = D(x0) + eps T(x0) = C_max on average)."""
-    pi0, q_c0, q_t0 = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi0, q_c0, q_t0))
-    if not (pi0.shape == q_c0.shape == q_t0.shape):
-        raise ValueError(f"pi0 {pi0.shape}, q_c0 {q_c0.shape}, q_t0 {q_t0.shape} must agree")
-    return pessimistic_eps(cost_limit, np.mean(np.sum(pi0 * q_c0, 1)),
-                           np.mean(np.sum(pi0 * q_t0, 1)))
-
-
-def report_eps(cost_limit: float, pi, q_c, q_t) -> np.ndarray:
-    """Return eps = C_max - (pi^T Q_C) / (pi^T Q_T) per state, the formula of the report's text
-    evaluated at every state as its code does (chapter 7 shows it): about C_max, since the cost per
-    remaining step is < 1, so its constraint never binds."""
-    pi, q_c, q_t = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (pi, q_c, q_t))
-    return cost_limit - np.sum(pi * q_c, 1) / np.sum(pi * q_t, 1)
-
-
-def pessimistic_eps(cost_limit: float, d_q: float, t_q: float, d_mc: float | None = None,
-                    t_mc: float | None = None) -> float:
-    """Return eps of Eq. (3.2) from the least favourable of two estimates of D(x0) and T(x0).
-
-    ``d_q``, ``t_q``: the networks' E[pi_k^T Q_C(x0)] and E[pi_k^T Q_T(x0)]; ``d_mc``, ``t_mc``:
-    the mean (discounted) cost return and length of recent episodes of pi_k. The guarantee holds
-    for the *true* D(x0), so take the larger D, and the larger T when C_max - D >= 0 (else the
-    smaller). Without ``d_mc`` this is ``(cost_limit - d_q) / t_q``."""
-    d, t = float(d_q), float(t_q)
-    if d_mc is not None and t_mc is not None and np.isfinite(d_mc) and np.isfinite(t_mc):
-        d = max(d, float(d_mc))
-        t = max(t, float(t_mc)) if cost_limit - d >= 0 else min(t, float(t_mc))
-    if not t > 0:
-        raise ValueError(f"the stopping time at x0 must be positive, got {t}")
-    return float((cost_limit - d) / t)
-
-
-def lyapunov_q(q_c, q_t, eps: float):
-    """Return Q_L = Q_C + max(eps, 0) Q_T, Eq. (3.2) (eps < 0, the recovery case: Q_L = Q_C;
-    eps = inf, no constraint yet: Q_C)."""
-    return q_c + max(eps, 0.0) * q_t if np.isfinite(eps) else q_c
-
-
-def jsd(p: torch.Tensor, q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """Return D_JSD(p, q) = (KL(p||m) + KL(q||m)) / 2, m = (p + q) / 2, per row, Eq. (3.5):
-    bounded by log 2 and defined where q has zeros (the LP's targets do)."""
-    m = 0.5 * (p + q)
-    kl = lambda a: (a * (torch.log(a + eps) - torch.log(m + eps))).sum(-1)  # noqa: E731
-    return 0.5 * (kl(p) + kl(q))
-
-
-def features(obs: np.ndarray, t: np.ndarray, horizon: int) -> np.ndarray:
-    """Return the network input: the observation and the remaining-time fraction 1 - t/H."""
-    return np.concatenate([np.asarray(obs, np.float32),
-                           (1.0 - np.asarray(t, np.float32) / horizon)[:, None]], 1)
-
-
-# --------------------------------------------------------------------------------------------
-# The agent: networks, optimizers and the quantities built from them
-# --------------------------------------------------------------------------------------------
-class SDQNAgent:
-    """The networks of sDQN, their optimizers, and eps_k.
-
-    ``q_r``, ``q_c``, ``q_t`` (target copies ``*_target``) map features (observation plus 1 - t/H)
-    to Q(x, .) in units of ``scale`` = H; ``policy`` is pi_theta, ``policy_k`` the frozen pi_k;
-    ``cost_limit`` is the (1 - cost_margin) C_max of Eq. (3.2).
-    """
+# ---- The agent: the networks, their optimizers, and the data of Eqs. (3.1), (3.3), (3.4) ---
+class SDQNAgent(SDQNNetworks):
+    """What :func:`train` trains: :class:`~pppo_lite.networks.SDQNNetworks`, their Adam
+    optimizers and eps_k; ``cost_limit`` is the (1 - cost_margin) C_max of Eq. (3.2)."""
 
     def __init__(self, obs_dim: int, n_act: int, cfg: SDQNConfig, scale: float,
                  cost_limit: float, gamma: float, gen: torch.Generator):
-        feat = obs_dim + 1
-        self.cfg, self.n_act, self.scale, self.gamma = cfg, n_act, float(scale), float(gamma)
+        super().__init__(obs_dim + 1, n_act, cfg.hidden_sizes, cfg.activation, scale, gen)
+        self.cfg, self.n_act, self.gamma = cfg, n_act, float(gamma)
         self.gamma_r = self.gamma if cfg.reward_gamma is None else float(cfg.reward_gamma)
         self.cost_limit = float(cost_limit) * (1.0 - cfg.cost_margin)
-        self.q_r, self.q_c, self.q_t = (q_network(feat, n_act, cfg.hidden_sizes, cfg.activation,
-                                                  gen) for _ in range(3))
-        self.q_r_target, self.q_c_target, self.q_t_target = (
-            copy.deepcopy(n).requires_grad_(False) for n in (self.q_r, self.q_c, self.q_t))
-        self.policy = core.CategoricalPolicy(core.mlp([feat, *cfg.hidden_sizes, n_act],
-                                                      cfg.activation, "orthogonal", gen,
-                                                      output_gain=0.01))
-        self.policy_k = copy.deepcopy(self.policy).requires_grad_(False)
         self.q_params = [p for n in (self.q_r, self.q_c, self.q_t) for p in n.parameters()]
         self.q_opt = torch.optim.Adam(self.q_params, lr=cfg.value_lr, foreach=True)
         self.pi_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, foreach=True)
@@ -379,21 +332,9 @@ class SDQNAgent:
         self.eps = float("inf")          # no constraint until the first eps_k
 
     @torch.no_grad()
-    def q_values(self, feat: torch.Tensor, target: bool = False):
-        """Return (Q_R, Q_C, Q_T) as float64 numpy arrays (B, A) in the env's units."""
-        nets = ((self.q_r_target, self.q_c_target, self.q_t_target) if target
-                else (self.q_r, self.q_c, self.q_t))
-        return tuple(n(feat).double().numpy() * self.scale for n in nets)
-
-    @torch.no_grad()
-    def pi_k(self, feat: torch.Tensor) -> np.ndarray:
-        """Return pi_k(.|x) at the states ``feat`` as float64 numpy (B, A)."""
-        return self.policy_k.log_probs(feat).double().exp().numpy()
-
-    @torch.no_grad()
     def lp_problem(self, feat: torch.Tensor, values=None, pi_k=None):
-        """Return the data ``(q_r, q_l, pi_k, eps)`` of Eq. (3.3) at the states ``feat``, for
-        :func:`solve_lp`; ``values`` (Q_R, Q_C, Q_T) and ``pi_k`` when already computed."""
+        """Return the data ``(q_r, q_l, pi_k, eps)`` of Eq. (3.3) at the states ``feat``;
+        ``values`` (Q_R, Q_C, Q_T) and ``pi_k`` when already computed."""
         q_r, q_c, q_t = self.q_values(feat) if values is None else values
         pi_k = np.asarray(self.pi_k(feat) if pi_k is None else pi_k, dtype=np.float64)
         pi_k = pi_k / pi_k.sum(1, keepdims=True)
@@ -420,40 +361,11 @@ class SDQNAgent:
         return y_r, y_c, y_t
 
 
-# --------------------------------------------------------------------------------------------
-# The steps of the training loop
-# --------------------------------------------------------------------------------------------
-class TimedBuffer(ReplayBuffer):
-    """The DQN replay buffer plus each transition's time index ``t`` and its ``end`` flag
-    (terminated, or truncated by the time limit H: no bootstrap in either)."""
-
-    FIELDS = ReplayBuffer.FIELDS + ("t", "end")
-
-    def __init__(self, capacity, obs_dim):
-        super().__init__(capacity, obs_dim)
-        self.t = np.zeros(capacity, dtype=np.float32)
-        self.end = np.zeros(capacity, dtype=np.float32)
-
-    def add_timed(self, t, end, *transition) -> None:
-        """Append K transitions (:meth:`ReplayBuffer.add`) with their ``t`` and ``end``."""
-        idx = (self.pos + np.arange(len(t))) % self.capacity
-        self.t[idx], self.end[idx] = t, end
-        self.add(*transition)
-
-    def minibatch(self, batch_size: int, rng: np.random.Generator, horizon: int) -> dict:
-        """Return a uniform minibatch with the features of x and x' added."""
-        b = self.sample(batch_size, rng)
-        t = b["t"].numpy()
-        b["feat"] = torch.as_tensor(features(b["obs"].numpy(), t, horizon))
-        b["next_feat"] = torch.as_tensor(features(b["next_obs"].numpy(), t + 1, horizon))
-        return b
-
-
+# ---- The steps of the training loop -------------------------------------------------------
 @dataclass
 class Run:
-    """What the loop carries between steps: time indices, recent x0, every episode so far."""
+    """What the loop keeps for Eq. (3.2): the latest x0 and every finished episode."""
 
-    t_now: np.ndarray
     x0: np.ndarray
     n_x0: int = 0
     ep_return: list = field(default_factory=list)
@@ -466,6 +378,13 @@ class Run:
             self.x0[self.n_x0 % len(self.x0)] = o
             self.n_x0 += 1
 
+    def add_episodes(self, b: core.Batch, gamma: float) -> None:
+        self.ep_return += b.ep_return.tolist()
+        self.ep_cost += b.ep_cost.tolist()
+        self.ep_disc_cost += b.ep_disc_cost.tolist()
+        self.ep_disc_len += (b.ep_length if gamma == 1.0
+                             else (1.0 - gamma ** b.ep_length) / (1.0 - gamma)).tolist()
+
 
 @torch.no_grad()
 def act(agent: SDQNAgent, obs: np.ndarray, t: np.ndarray, horizon: int, rng):
@@ -475,22 +394,13 @@ def act(agent: SDQNAgent, obs: np.ndarray, t: np.ndarray, horizon: int, rng):
     return np.where(explore, rng.integers(0, agent.n_act, size=len(obs)), a), logp
 
 
-def store(buffer: TimedBuffer, run: Run, b: core.Batch, new_obs: np.ndarray, horizon: int,
-          cfg: SDQNConfig, gamma: float) -> None:
-    """Put a one-step Batch's real transitions into the buffer; advance ``run``."""
-    v, t = b.valid[0], run.t_now.copy()
-    end = b.terminated[0] | (b.truncated[0] & (t + 1 >= horizon))
-    if cfg.cost_bounds is not None:
-        check_cost_bounds(b.cost[0][v], cfg.cost_bounds)
-    buffer.add_timed(t[v], end[v], b.obs[0][v], b.act[0][v], b.rew[0][v], b.cost[0][v],
-                     b.next_obs[0][v], b.terminated[0][v], b.truncated[0][v])
-    run.t_now = np.where(v, t + 1, 0)                   # an autoreset step starts at t = 0
-    run.add_x0(new_obs[~v])                             # the new episodes' initial states
-    run.ep_return += b.ep_return.tolist()
-    run.ep_cost += b.ep_cost.tolist()
-    run.ep_disc_cost += b.ep_disc_cost.tolist()
-    run.ep_disc_len += (b.ep_length if gamma == 1.0
-                        else (1.0 - gamma ** b.ep_length) / (1.0 - gamma)).tolist()
+def minibatch(buffer: TimedReplayBuffer, batch_size: int, rng, horizon: int) -> dict:
+    """Return a uniform minibatch of the buffer with the features of x and x' added."""
+    b = buffer.sample(batch_size, rng)
+    t = b["t"].numpy()
+    b["feat"] = torch.as_tensor(features(b["obs"].numpy(), t, horizon))
+    b["next_feat"] = torch.as_tensor(features(b["next_obs"].numpy(), t + 1, horizon))
+    return b
 
 
 def anneal(agent: SDQNAgent, steps: int) -> None:
@@ -503,11 +413,11 @@ def anneal(agent: SDQNAgent, steps: int) -> None:
 
 def update_q(agent: SDQNAgent, mb: dict, iteration: int) -> float:
     """One Adam step on the summed TD losses of Q_R, Q_C, Q_T (Eqs. 3.4, 3.1); return it."""
-    act_ = mb["act"].unsqueeze(1)
     loss = 0.0
     for net, y, name in zip((agent.q_r, agent.q_c, agent.q_t), agent.targets(mb),
                             ("q_r_loss", "q_c_loss", "q_t_loss")):
-        loss_k = td_loss(net(mb["feat"]).gather(1, act_).squeeze(1), y, agent.cfg.loss)
+        loss_k = td_loss(net(mb["feat"]).gather(1, mb["act"].unsqueeze(1)).squeeze(1), y,
+                         agent.cfg.loss)
         loss = loss + core.check_finite(name, loss_k, iteration)
     agent.q_opt.zero_grad()
     loss.backward()
@@ -526,13 +436,11 @@ def update_eps(agent: SDQNAgent, run: Run, horizon: int) -> dict:
     _, q_c0, q_t0 = agent.q_values(feat0)
     p0 = agent.pi_k(feat0)
     d_q, t_q = float(np.mean((p0 * q_c0).sum(1))), float(np.mean((p0 * q_t0).sum(1)))
-    diag = {"q_c0": d_q, "q_t0": t_q}
     n_mc = min(cfg.eps_mc_episodes, len(run.ep_disc_cost))
-    d_mc = float(np.mean(run.ep_disc_cost[-n_mc:])) if n_mc else None
-    t_mc = float(np.mean(run.ep_disc_len[-n_mc:])) if n_mc else None
-    diag.update(d0_mc=float("nan") if d_mc is None else d_mc,
-                t0_mc=float("nan") if t_mc is None else t_mc)
-    t_q = float(np.mean(np.sum(p0 * np.maximum(q_t0, 1e-6), 1)))
+    d_mc = float(np.mean(run.ep_disc_cost[-n_mc:])) if n_mc else float("nan")
+    t_mc = float(np.mean(run.ep_disc_len[-n_mc:])) if n_mc else float("nan")
+    diag = {"q_c0": d_q, "q_t0": t_q, "d0_mc": d_mc, "t0_mc": t_mc}
+    t_q = float(np.mean(np.sum(p0 * np.maximum(q_t0, 1e-6), 1)))         # T(x0) > 0
     if cfg.eps_source == "episodes" and n_mc and np.isfinite(d_mc) and t_mc > 0:
         agent.eps = pessimistic_eps(agent.cost_limit, d_mc, t_mc)                 # Eq. (3.2)
     elif cfg.eps_source == "pessimistic":
@@ -542,13 +450,13 @@ def update_eps(agent: SDQNAgent, run: Run, horizon: int) -> dict:
     return {**diag, "eps": agent.eps}
 
 
-def update_policy(agent: SDQNAgent, buffer: TimedBuffer, rng, horizon: int,
+def update_policy(agent: SDQNAgent, buffer: TimedReplayBuffer, rng, horizon: int,
                   iteration: int) -> dict:
     """``policy_iters`` JSD steps of pi_theta toward the LP's solutions (Eqs. 3.3, 3.5) on replayed
     states, then pi_{k+1} = pi_theta; return the row's LP and JSD diagnostics."""
     infeasible, binding = [], []
     for _ in range(agent.cfg.policy_iters):
-        mb = buffer.minibatch(agent.cfg.batch_size, rng, horizon)
+        mb = minibatch(buffer, agent.cfg.batch_size, rng, horizon)
         q_r, q_l, pi_k, eps = agent.lp_problem(mb["feat"])
         pi_star, feasible = agent.solve_lp(q_r, q_l, pi_k, eps)                   # Eq. (3.3)
         infeasible.append(1.0 - feasible.mean())
@@ -563,15 +471,6 @@ def update_policy(agent: SDQNAgent, buffer: TimedBuffer, rng, horizon: int,
     agent.policy_k.load_state_dict(agent.policy.state_dict())                     # pi_{k+1}
     return {"jsd": float(loss.detach()), "lp_infeasible": float(np.mean(infeasible)),
             "lp_binding": float(np.mean(binding))}
-
-
-def check_cost_bounds(cost: np.ndarray, bounds) -> None:
-    """Raise ValueError if a per-step cost lies outside ``cfg.cost_bounds`` (Q_C's clip)."""
-    lo, hi = bounds
-    if cost.size and (cost.min() < lo or cost.max() > hi):
-        raise ValueError(f"a per-step cost of {cost.min() if cost.min() < lo else cost.max()!r} "
-                         f"lies outside cost_bounds={tuple(bounds)!r}, which clips Q_C's target; "
-                         "set cost_bounds to the env's cost range, or None")
 
 
 def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
@@ -595,35 +494,39 @@ def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -
     horizon = cfg.horizon or cmdp.spec_of(cfg.env_id).horizon
     gamma, cost_limit = float(cmdp.constraint_attr(env, "gamma", 1.0)), cmdp.cost_limit_of(env)
     agent = SDQNAgent(obs_dim, n_act, cfg, horizon, cost_limit, gamma, gen)
-    buffer = TimedBuffer(min(cfg.buffer_size, cfg.total_steps + env.num_envs), obs_dim)
+    buffer = TimedReplayBuffer(min(cfg.buffer_size, cfg.total_steps + env.num_envs), obs_dim,
+                               env.num_envs, horizon)
     hist = core.History(meta={"algo": "sdqn", "config": dataclasses.asdict(cfg),
                               "env_id": cfg.env_id, "horizon": horizon})
     hist.agent = agent
     clock, collector, episodes = core.Stopwatch(), core.StepCollector(env, rng), EpisodeLog()
-    run = Run(np.zeros(env.num_envs, dtype=np.int64),
-              np.zeros((cfg.eps_x0_samples, obs_dim), dtype=np.float32))
+    run = Run(np.zeros((cfg.eps_x0_samples, obs_dim), dtype=np.float32))
     run.add_x0(collector.obs)
     n_episodes, updates, policy_updates, q_losses = 0, 0, 0, []
     for k in core.iterate(-(-cfg.total_steps // cfg.policy_interval), progress, "sDQN"):
         row_end = min((k + 1) * cfg.policy_interval, cfg.total_steps)
         while True:                                     # one iteration: policy_interval steps
-            b = collector.collect(lambda obs: act(agent, obs, run.t_now, horizon, rng), 1)
-            store(buffer, run, b, collector.obs, horizon, cfg, gamma)
+            b = collector.collect(lambda obs: act(agent, obs, buffer.t_now, horizon, rng), 1)
+            if cfg.cost_bounds is not None:
+                cmdp.check_cost_bounds(cfg.cost_bounds, b.cost[0][b.valid[0]])
+            buffer.store(b)
+            run.add_x0(collector.obs[~b.valid[0]])      # the new episodes' initial states
+            run.add_episodes(b, gamma)
             episodes.add(b)
             n_episodes += len(b.ep_return)
             steps = collector.total_steps
             if steps >= cfg.learning_starts and cfg.anneal_lr:
                 anneal(agent, steps)
-            while updates < updates_due(steps, cfg):
-                q_losses.append(update_q(agent, buffer.minibatch(cfg.batch_size, rng, horizon), k))
+            while updates < updates_due(steps, cfg):                        # Eqs. (3.1), (3.4)
+                q_losses.append(update_q(agent, minibatch(buffer, cfg.batch_size, rng, horizon), k))
                 updates += 1
             if steps >= row_end:
                 break
         diag = {"eps": float("nan"), "lp_infeasible": float("nan"), "jsd": float("nan")}
         if steps >= cfg.learning_starts:
-            diag.update(update_eps(agent, run, horizon))
+            diag.update(update_eps(agent, run, horizon))                    # Eq. (3.2)
         if steps >= cfg.learning_starts + cfg.baseline_steps:
-            diag.update(update_policy(agent, buffer, rng, horizon, k))
+            diag.update(update_policy(agent, buffer, rng, horizon, k))      # Eqs. (3.3), (3.5)
             policy_updates += 1
         hist.log(iteration=k, env_steps=steps, episodes=n_episodes, **episodes.row(cost_limit),
                  wall_time=clock(), q_loss=float(np.mean(q_losses)) if q_losses else float("nan"),

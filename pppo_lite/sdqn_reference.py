@@ -11,6 +11,8 @@ import warnings
 
 import numpy as np
 
+from pppo_lite import core
+
 __all__ = ["solve_lp_pulp"]
 
 
@@ -25,9 +27,7 @@ def solve_lp_pulp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, n
     """
     import pulp
 
-    from pppo_lite.sdqn import lp_inputs         # sdqn imports this module
-
-    q_r, q_l, pi_k, eps, single = lp_inputs(q_r, q_l, pi_k, eps)
+    q_r, q_l, pi_k, eps, single = core.check_lp_problem(q_r, q_l, pi_k, eps)
     n, n_act = q_r.shape
     b = eps + np.einsum("ba,ba->b", pi_k, q_l)
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pppo_lite import core
+
 __all__ = ["solve_lp"]
 
 
@@ -19,9 +21,7 @@ def solve_lp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
     """Drop-in for :func:`pppo_lite.sdqn.solve_lp`: the same vertex enumeration (pure actions
     first, then the edges i < j in ``np.triu_indices`` order, the first best wins; the
     infeasible rule of the reference), as arrays of shape (B, candidates)."""
-    from pppo_lite.sdqn import lp_inputs        # the readable module imports this one
-
-    q_r, q_l, pi_k, eps, single = lp_inputs(q_r, q_l, pi_k, eps)
+    q_r, q_l, pi_k, eps, single = core.check_lp_problem(q_r, q_l, pi_k, eps)
     n, n_act = q_r.shape
     b = eps + np.einsum("ba,ba->b", pi_k, q_l)                       # pi^T q_l <= b
     rows = np.arange(n)
