@@ -378,12 +378,21 @@ class Run:
             self.x0[self.n_x0 % len(self.x0)] = o
             self.n_x0 += 1
 
-    def add_episodes(self, b: core.Batch, gamma: float) -> None:
-        self.ep_return += b.ep_return.tolist()
-        self.ep_cost += b.ep_cost.tolist()
-        self.ep_disc_cost += b.ep_disc_cost.tolist()
-        self.ep_disc_len += (b.ep_length if gamma == 1.0
-                             else (1.0 - gamma ** b.ep_length) / (1.0 - gamma)).tolist()
+
+def record(b: core.Batch, new_obs: np.ndarray, buffer: TimedReplayBuffer, run: Run,
+           episodes: EpisodeLog, cfg: SDQNConfig, gamma: float) -> None:
+    """Put a one-step Batch's transitions in the buffer, its finished episodes in ``run`` and
+    ``episodes``, and the initial states of the episodes that follow in ``run``."""
+    if cfg.cost_bounds is not None:
+        cmdp.check_cost_bounds(cfg.cost_bounds, b.cost[0][b.valid[0]])
+    buffer.store(b)
+    run.add_x0(new_obs[~b.valid[0]])                     # autoreset steps start new episodes
+    run.ep_return += b.ep_return.tolist()
+    run.ep_cost += b.ep_cost.tolist()
+    run.ep_disc_cost += b.ep_disc_cost.tolist()
+    run.ep_disc_len += (b.ep_length if gamma == 1.0
+                        else (1.0 - gamma ** b.ep_length) / (1.0 - gamma)).tolist()
+    episodes.add(b)
 
 
 @torch.no_grad()
@@ -474,15 +483,13 @@ def update_policy(agent: SDQNAgent, buffer: TimedReplayBuffer, rng, horizon: int
 
 
 def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -> core.History:
-    """Train sDQN; return the History (one row per ``cfg.policy_interval`` steps) with
-    ``hist.agent`` the trained :class:`SDQNAgent`.
+    """Train sDQN; return the History (one row per ``cfg.policy_interval`` steps), ``hist.agent``
+    the trained :class:`SDQNAgent`, ``hist.meta["ep_return"]``, ``["ep_cost"]`` every episode's.
 
-    Row keys: those of :func:`core.episode_metrics`, ``iteration``, ``env_steps``,
-    ``episodes``, ``wall_time``, ``eps`` (eps_k), ``q_c0``, ``q_t0`` (the networks' D(x0),
-    T(x0)), ``d0_mc``, ``t0_mc`` (the episodes'), ``lp_infeasible``, ``lp_binding`` (shares of
-    the JSD states where Eq. (3.3) was infeasible or pi* is worse in Q_R than greedy), ``jsd``,
-    ``q_loss``, ``policy_updates``. ``hist.meta["ep_return"]``, ``["ep_cost"]``: every episode.
-    """
+    Row keys: :func:`core.episode_metrics`'s, ``iteration``, ``env_steps``, ``episodes``,
+    ``wall_time``, ``eps`` (eps_k), ``q_c0``, ``q_t0`` (the networks' D(x0), T(x0)), ``d0_mc``,
+    ``t0_mc`` (the episodes'), ``lp_infeasible``, ``lp_binding`` (shares of JSD states where (3.3)
+    is infeasible, pi* worse in Q_R than greedy), ``jsd``, ``q_loss``, ``policy_updates``."""
     if not isinstance(cfg, SDQNConfig):
         raise TypeError(f"cfg must be an SDQNConfig, got {type(cfg).__name__}")
     core.setup_torch()
@@ -501,19 +508,13 @@ def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -
     hist.agent = agent
     clock, collector, episodes = core.Stopwatch(), core.StepCollector(env, rng), EpisodeLog()
     run = Run(np.zeros((cfg.eps_x0_samples, obs_dim), dtype=np.float32))
-    run.add_x0(collector.obs)
-    n_episodes, updates, policy_updates, q_losses = 0, 0, 0, []
+    run.add_x0(collector.obs)                           # the first episodes' x0
+    updates, policy_updates, q_losses = 0, 0, []
     for k in core.iterate(-(-cfg.total_steps // cfg.policy_interval), progress, "sDQN"):
         row_end = min((k + 1) * cfg.policy_interval, cfg.total_steps)
         while True:                                     # one iteration: policy_interval steps
             b = collector.collect(lambda obs: act(agent, obs, buffer.t_now, horizon, rng), 1)
-            if cfg.cost_bounds is not None:
-                cmdp.check_cost_bounds(cfg.cost_bounds, b.cost[0][b.valid[0]])
-            buffer.store(b)
-            run.add_x0(collector.obs[~b.valid[0]])      # the new episodes' initial states
-            run.add_episodes(b, gamma)
-            episodes.add(b)
-            n_episodes += len(b.ep_return)
+            record(b, collector.obs, buffer, run, episodes, cfg, gamma)
             steps = collector.total_steps
             if steps >= cfg.learning_starts and cfg.anneal_lr:
                 anneal(agent, steps)
@@ -528,10 +529,10 @@ def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -
         if steps >= cfg.learning_starts + cfg.baseline_steps:
             diag.update(update_policy(agent, buffer, rng, horizon, k))      # Eqs. (3.3), (3.5)
             policy_updates += 1
-        hist.log(iteration=k, env_steps=steps, episodes=n_episodes, **episodes.row(cost_limit),
-                 wall_time=clock(), q_loss=float(np.mean(q_losses)) if q_losses else float("nan"),
+        q_loss, q_losses = float(np.mean(q_losses)) if q_losses else float("nan"), []
+        hist.log(iteration=k, env_steps=steps, episodes=len(run.ep_return),
+                 **episodes.row(cost_limit), wall_time=clock(), q_loss=q_loss,
                  policy_updates=policy_updates, **diag)
-        q_losses = []
         if core.stop_requested(callback, hist) or steps >= cfg.total_steps:
             break
     hist.meta["ep_return"], hist.meta["ep_cost"] = run.ep_return, run.ep_cost
