@@ -37,7 +37,7 @@ buffer for ``learning_starts`` steps; the Q-functions then learn at every step; 
 the cost-to-go depends on the time left, so the networks (:class:`pppo_lite.networks.SDQNNetworks`)
 see the observation and 1 - t/H (Pardo et al. 2018), the time limit ends the finite-horizon CMDP
 (no bootstrap at t = H), and values are learned in units of H. What we add to the paper (off in
-:data:`PAPER_PRESET`) is the Config's second section and the functions under "Extensions";
+:data:`PAPER_PRESET`) is in :mod:`pppo_lite.sdqn_extensions`;
 benchmarks/NOTES_sdqn.md has the runs behind the defaults.
 """
 from __future__ import annotations
@@ -55,17 +55,19 @@ from pppo_lite.dqn import (EpisodeLog, TimedReplayBuffer, check_discrete, polyak
                            td_target, updates_due)
 from pppo_lite.fast import sdqn as fast_sdqn
 from pppo_lite.networks import SDQNNetworks
+from pppo_lite.sdqn_extensions import SDQNExtensions, clip_targets, pessimistic_eps
 from pppo_lite.sdqn_reference import solve_lp_pulp  # noqa: F401  (the LP's reference, Eq. 3.3)
 
 __all__ = ["SDQNConfig", "PAPER_PRESET", "SDQNAgent", "train", "solve_lp", "solve_lp_pulp",
-           "lyapunov_eps", "report_eps", "pessimistic_eps", "lyapunov_q", "expected_target",
-           "stopping_time_target", "stopping_time_bounds", "clip_targets", "jsd", "features",
-           "last_episodes"]
+           "lyapunov_eps", "report_eps", "lyapunov_q", "expected_target", "stopping_time_target",
+           "jsd", "features", "last_episodes"]
 
 
 @dataclass(frozen=True)
-class SDQNConfig:
-    """Hyperparameters of :func:`train` (Chow et al. give none for CartPole; ours)."""
+class SDQNConfig(SDQNExtensions):
+    """Hyperparameters of :func:`train` (Chow et al. give none for CartPole; ours). The fields
+    below are the paper's algorithm's; those it inherits from
+    :class:`~pppo_lite.sdqn_extensions.SDQNExtensions` are what we add (off in PAPER_PRESET)."""
 
     seed: int = 0
     """Seed of everything (networks, exploration, replay sampling, env resets)."""
@@ -116,32 +118,13 @@ class SDQNConfig:
     """Solve Eq. (3.3) for all states at once (:func:`pppo_lite.fast.sdqn.solve_lp`), not state
     by state (:func:`solve_lp`); the same answers to float rounding."""
 
-    # ---- Extensions, not in the paper or the report (off in PAPER_PRESET) ------------------
-    eps_source: str = "episodes"
-    """Where Eq. (3.2) takes D(x0) and T(x0) from: "q" (the paper: the networks at recent x0),
-    "episodes" (mean cost return and length of the latest ``eps_mc_episodes`` episodes of pi_k),
-    "pessimistic" (whichever gives the smaller eps, :func:`pessimistic_eps`)."""
-    eps_mc_episodes: int = 10
-    """Latest finished episodes averaged for the Monte-Carlo D(x0) and T(x0); >= 1."""
-    cost_margin: float = 0.2
-    """Share of C_max held back: Eq. (3.2) uses (1 - cost_margin) C_max; in [0, 1)."""
-    anneal_lr: bool = True
-    """Decay ``value_lr`` and ``policy_lr`` linearly to 0 over ``total_steps``."""
-    clip_q_t: bool = True
-    """Clip Q_T's target, Eq. (3.1), to [1, sum_{k < H - t} gamma^k] (stopping_time_bounds)."""
-    cost_bounds: tuple | None = (0.0, 1.0)
-    """(c_lo, c_hi), the per-step cost's range: clips the target of Eq. (3.1) to what n such steps
-    can sum to, and :func:`train` refuses a cost outside it; None: no clip."""
-    double_q: bool = True
-    """Pick pi*(.|x') of Eq. (3.4) on the online networks, rate it by the target Q_R (van Hasselt
-    et al. 2016); False picks it on the target networks."""
-
     def __post_init__(self):
         core.check_fields(self, counts=("total_steps", "num_envs", "buffer_size", "batch_size",
                                         "train_every", "policy_interval", "policy_iters",
-                                        "eps_x0_samples", "eps_mc_episodes"),
+                                        "eps_x0_samples"),
                           positive=("value_lr", "policy_lr", "max_grad_norm"),
-                          unit=("explore_eps", "cost_margin"))
+                          unit=("explore_eps",))
+        super().__post_init__()
         for name in ("learning_starts", "baseline_steps"):
             core.check_int(name, getattr(self, name), minimum=0)
         if self.horizon is not None:
@@ -152,12 +135,7 @@ class SDQNConfig:
         core.check_gamma("tau", self.tau)
         if self.reward_gamma is not None:
             core.check_gamma("reward_gamma", self.reward_gamma)
-        if self.cost_margin >= 1:
-            raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
-        core.check_choice("eps_source", self.eps_source, ("episodes", "q", "pessimistic"))
         core.check_choice("loss", self.loss, ("huber", "mse"))
-        if self.cost_bounds is not None:
-            cmdp.check_cost_bounds(self.cost_bounds)
         core.check_sizes("hidden_sizes", self.hidden_sizes)
 
 
@@ -268,50 +246,6 @@ def features(obs: np.ndarray, t: np.ndarray, horizon: int) -> np.ndarray:
     """Return the network input: the observation and the remaining-time fraction 1 - t/H."""
     return np.concatenate([np.asarray(obs, np.float32),
                            (1.0 - np.asarray(t, np.float32) / horizon)[:, None]], 1)
-
-
-# ---- Extensions (off in PAPER_PRESET): a pessimistic eps, clipped targets -----------------
-def pessimistic_eps(cost_limit: float, d_q: float, t_q: float, d_mc: float | None = None,
-                    t_mc: float | None = None) -> float:
-    """Return eps of Eq. (3.2) from the least favourable of two estimates of D(x0) and T(x0).
-
-    ``d_q``, ``t_q``: the networks' E[pi_k^T Q_C(x0)] and E[pi_k^T Q_T(x0)]; ``d_mc``, ``t_mc``:
-    the mean (discounted) cost return and length of recent episodes of pi_k. The guarantee holds
-    for the *true* D(x0), so take the larger D, and the larger T when C_max - D >= 0 (else the
-    smaller). Without ``d_mc`` this is ``(cost_limit - d_q) / t_q``."""
-    d, t = float(d_q), float(t_q)
-    if d_mc is not None and t_mc is not None and np.isfinite(d_mc) and np.isfinite(t_mc):
-        d = max(d, float(d_mc))
-        t = max(t, float(t_mc)) if cost_limit - d >= 0 else min(t, float(t_mc))
-    if not t > 0:
-        raise ValueError(f"the stopping time at x0 must be positive, got {t}")
-    return float((cost_limit - d) / t)
-
-
-def stopping_time_bounds(t, horizon: int, gamma: float):
-    """Return (lower, upper) = (1, sum_{k < H - t} gamma^k): the range of T(x_t, a) at time
-    index ``t`` (numpy or torch) of an episode the time limit ends at ``horizon``."""
-    core.check_gamma("gamma", gamma)
-    lib = torch if isinstance(t, torch.Tensor) else np
-    left = lib.clip(horizon - t, 1, None)
-    upper = left * 1.0 if gamma == 1.0 else (1.0 - gamma ** left) / (1.0 - gamma)
-    return lib.ones_like(upper), upper
-
-
-def clip_targets(y_c, y_t, t, horizon: int, gamma: float, scale: float, clip_q_t: bool,
-                 cost_bounds):
-    """Return (y_C, y_T) held to the ranges a cost-to-go and a stopping time can have (the
-    extensions ``clip_q_t``, ``cost_bounds``); targets in units of ``scale``."""
-    if not clip_q_t and cost_bounds is None:
-        return y_c, y_t
-    lo, hi = stopping_time_bounds(t, horizon, gamma)
-    if clip_q_t:
-        y_t = torch.minimum(torch.maximum(y_t, lo / scale), hi / scale)
-    if cost_bounds is not None:
-        c_lo, c_hi = cost_bounds
-        y_c = torch.minimum(torch.maximum(y_c, torch.clamp(c_lo * hi, max=c_lo) / scale),
-                            torch.clamp(c_hi * hi, min=c_hi) / scale)
-    return y_c, y_t
 
 
 # ---- The agent: the networks, their optimizers, and the data of Eqs. (3.1), (3.3), (3.4) ---

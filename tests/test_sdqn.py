@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import pppo_lite
-from pppo_lite import core, sdqn
+from pppo_lite import core, sdqn, sdqn_extensions
 from pppo_lite.fast import sdqn as fast_sdqn
 from pppo_lite.sdqn import (SDQNConfig, lyapunov_eps, pessimistic_eps, report_eps, solve_lp,
                             solve_lp_pulp, stopping_time_target, expected_target)
@@ -267,11 +267,11 @@ def test_stopping_time_bounds_and_the_clipped_q_t_and_q_c_targets():
     cost_bounds=(0, 2) holds y_C in [0, 2 (H - t)], leaving targets inside unchanged."""
     t = np.array([0, 5, 199, 200, 250])
     for gamma in (1.0, 0.9):
-        lo, hi = sdqn.stopping_time_bounds(t, 200, gamma)
+        lo, hi = sdqn_extensions.stopping_time_bounds(t, 200, gamma)
         want = [sum(gamma ** k for k in range(max(200 - int(x), 1))) for x in t]
         np.testing.assert_allclose(hi, want, rtol=1e-12)
         np.testing.assert_array_equal(lo, 1.0)
-        lo_t, hi_t = sdqn.stopping_time_bounds(torch.tensor(t, dtype=torch.float64), 200, gamma)
+        lo_t, hi_t = sdqn_extensions.stopping_time_bounds(torch.tensor(t, dtype=torch.float64), 200, gamma)
         np.testing.assert_allclose(hi_t.numpy(), want, rtol=1e-12)
     y = {}
     for clip in (False, True):
