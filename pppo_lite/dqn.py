@@ -25,9 +25,9 @@ bootstraps from Q_theta-(s', .) at the final observation s' of the episode. Each
 transition carries its own s', so nothing is ever bootstrapped across an episode boundary; the
 reset steps of the vector env's NEXT_STEP autoreset are not transitions and never enter D.
 
-The pieces sDQN reuses: :func:`td_target`, :func:`td_loss`, :class:`ReplayBuffer`,
-:func:`polyak_update`, :func:`check_discrete`, :func:`q_network`, :class:`EpisodeLog`,
-:class:`TimedReplayBuffer`.
+The pieces sDQN reuses: :func:`td_target`, :func:`td_loss`, :func:`polyak_update`,
+:func:`check_discrete`, :func:`q_network`; the replay buffer D and the episode log are in
+:mod:`pppo_lite.replay`.
 """
 from __future__ import annotations
 
@@ -41,10 +41,10 @@ from torch import nn
 
 import pppo_lite
 from pppo_lite import cmdp, core
+from pppo_lite.replay import EpisodeLog, ReplayBuffer
 
 __all__ = ["DQNConfig", "DQNAgent", "train", "td_target", "next_state_value", "td_loss",
-           "linear_schedule", "polyak_update", "check_discrete", "q_network", "ReplayBuffer",
-           "EpisodeLog"]
+           "linear_schedule", "polyak_update", "check_discrete", "q_network"]
 
 
 @dataclass(frozen=True)
@@ -206,80 +206,6 @@ def q_network(obs_dim: int, n_actions: int, hidden_sizes, activation: str,
                     init="orthogonal", generator=generator, output_gain=1.0)
 
 
-class ReplayBuffer:
-    """The replay buffer D: a fixed-capacity ring of transitions in preallocated numpy arrays.
-
-    Each row is one real transition (s, a, r, c, s', terminated, truncated): ``next_obs`` is the
-    observation that step produced (the final one if the episode ended there), so a sample never
-    mixes two episodes; :func:`store` fills ``terminated`` with ``Batch.task_end``, the flag of
-    Eq. (1). A subclass adds columns by extending ``FIELDS``.
-    """
-
-    FIELDS = ("obs", "act", "rew", "cost", "next_obs", "terminated", "truncated")
-
-    def __init__(self, capacity: int, obs_dim: int):
-        if capacity < 1 or obs_dim < 1:
-            raise ValueError(f"capacity and obs_dim must be positive, got {capacity}, {obs_dim}")
-        self.capacity = int(capacity)
-        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.act = np.zeros(capacity, dtype=np.int64)
-        for name in ("rew", "cost", "terminated", "truncated"):
-            setattr(self, name, np.zeros(capacity, dtype=np.float32))
-        self.pos = 0        # next row to write
-        self.size = 0       # rows filled
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, obs, act, rew, cost, next_obs, terminated, truncated) -> None:
-        """Append K transitions (arrays with leading dimension K), overwriting the oldest."""
-        obs = np.asarray(obs, dtype=np.float32)
-        k = len(obs)
-        if k == 0:
-            return
-        if k > self.capacity:
-            raise ValueError(f"cannot add {k} transitions to a buffer of capacity {self.capacity}")
-        idx = (self.pos + np.arange(k)) % self.capacity
-        for name, value in zip(self.FIELDS, (obs, act, rew, cost, next_obs, terminated, truncated)):
-            getattr(self, name)[idx] = value
-        self.pos = int((self.pos + k) % self.capacity)
-        self.size = int(min(self.size + k, self.capacity))
-
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-        """Return a minibatch drawn uniformly (with replacement) from the filled rows."""
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        return self.take(rng.integers(0, self.size, size=batch_size))
-
-    def take(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
-        """Return the rows ``idx`` as a dict of tensors."""
-        return {name: torch.from_numpy(getattr(self, name)[idx]) for name in self.FIELDS}
-
-
-class EpisodeLog:
-    """The episodes finished since the last History row, gathered one step batch at a time.
-
-    :meth:`row` returns :func:`core.episode_metrics` of all of them and starts afresh; step-based
-    agents (DQN, sDQN) log one row per fixed number of transitions this way.
-    """
-
-    KEYS = ("ep_return", "ep_cost", "ep_disc_return", "ep_disc_cost")
-
-    def __init__(self):
-        self.parts = {k: [] for k in self.KEYS}
-
-    def add(self, batch: core.Batch) -> None:
-        for k in self.KEYS:
-            self.parts[k].append(getattr(batch, k))
-
-    def row(self, cost_limit: float) -> dict:
-        empty = np.zeros((0, 0))
-        done = {k: np.concatenate(v) if v else np.zeros(0) for k, v in self.parts.items()}
-        self.parts = {k: [] for k in self.KEYS}
-        return core.episode_metrics(core.Batch(*(empty,) * 9, **done), cost_limit)
-
-
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
@@ -397,35 +323,3 @@ def train(cfg: DQNConfig, env=None, *, progress: bool = False, callback=None) ->
         if core.stop_requested(callback, hist) or collector.total_steps >= cfg.total_steps:
             break
     return hist
-
-
-# --------------------------------------------------------------------------------------------
-# A replay buffer for time-aware agents (sDQN)
-# --------------------------------------------------------------------------------------------
-class TimedReplayBuffer(ReplayBuffer):
-    """The replay buffer of an agent whose networks read the remaining time 1 - t/H (sDQN): each
-    transition also keeps its time index ``t`` within its episode and its ``end`` flag
-    (terminated, or truncated at the horizon H: no bootstrap in either); ``t_now`` holds each
-    sub-env's current time index."""
-
-    FIELDS = ReplayBuffer.FIELDS + ("t", "end")
-
-    def __init__(self, capacity: int, obs_dim: int, num_envs: int, horizon: int):
-        super().__init__(capacity, obs_dim)
-        self.t = np.zeros(capacity, dtype=np.float32)
-        self.end = np.zeros(capacity, dtype=np.float32)
-        self.horizon, self.t_now = int(horizon), np.zeros(num_envs, dtype=np.int64)
-
-    def store(self, b: core.Batch) -> None:
-        """Put the real transitions of a one-step Batch in (reset steps left out), each with its
-        ``t`` and ``end``, and advance ``t_now`` (an autoreset step starts the next at t = 0)."""
-        v, t = b.valid[0], self.t_now
-        end = b.terminated[0] | (b.truncated[0] & (t + 1 >= self.horizon))
-        idx = (self.pos + np.arange(int(v.sum()))) % self.capacity
-        self.t[idx], self.end[idx] = t[v], end[v]
-        self.add(b.obs[0][v], b.act[0][v], b.rew[0][v], b.cost[0][v], b.next_obs[0][v],
-                 b.terminated[0][v], b.truncated[0][v])
-        self.t_now = np.where(v, t + 1, 0)
-
-
-__all__ += ["TimedReplayBuffer"]

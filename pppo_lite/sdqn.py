@@ -51,11 +51,11 @@ from torch import nn
 
 import pppo_lite
 from pppo_lite import cmdp, core
-from pppo_lite.dqn import (EpisodeLog, TimedReplayBuffer, check_discrete, polyak_update, td_loss,
-                           td_target, updates_due)
+from pppo_lite.dqn import check_discrete, polyak_update, td_loss, td_target, updates_due
 from pppo_lite.fast import sdqn as fast_sdqn
 from pppo_lite.networks import SDQNNetworks
-from pppo_lite.sdqn_extensions import SDQNExtensions, clip_targets, pessimistic_eps
+from pppo_lite.replay import EpisodeLog, TimedReplayBuffer
+from pppo_lite.sdqn_extensions import SDQNExtensions, anneal, clip_targets, pessimistic_eps
 from pppo_lite.sdqn_reference import solve_lp_pulp  # noqa: F401  (the LP's reference, Eq. 3.3)
 
 __all__ = ["SDQNConfig", "PAPER_PRESET", "SDQNAgent", "train", "solve_lp", "solve_lp_pulp",
@@ -344,14 +344,6 @@ def minibatch(buffer: TimedReplayBuffer, batch_size: int, rng, horizon: int) -> 
     b["feat"] = torch.as_tensor(features(b["obs"].numpy(), t, horizon))
     b["next_feat"] = torch.as_tensor(features(b["next_obs"].numpy(), t + 1, horizon))
     return b
-
-
-def anneal(agent: SDQNAgent, steps: int) -> None:
-    """Set both learning rates to their share 1 - steps/total_steps (``cfg.anneal_lr``)."""
-    frac = max(1.0 - steps / agent.cfg.total_steps, 0.0)
-    for opt, lr in ((agent.q_opt, agent.cfg.value_lr), (agent.pi_opt, agent.cfg.policy_lr)):
-        for g in opt.param_groups:
-            g["lr"] = lr * frac
 
 
 def update_q(agent: SDQNAgent, mb: dict, iteration: int) -> float:

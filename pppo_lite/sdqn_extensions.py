@@ -29,7 +29,7 @@ import torch
 
 from pppo_lite import cmdp, core
 
-__all__ = ["SDQNExtensions", "pessimistic_eps", "stopping_time_bounds", "clip_targets"]
+__all__ = ["SDQNExtensions", "pessimistic_eps", "stopping_time_bounds", "clip_targets", "anneal"]
 
 
 @dataclass(frozen=True)
@@ -105,3 +105,12 @@ def clip_targets(y_c, y_t, t, horizon: int, gamma: float, scale: float, clip_q_t
         y_c = torch.minimum(torch.maximum(y_c, torch.clamp(c_lo * hi, max=c_lo) / scale),
                             torch.clamp(c_hi * hi, min=c_hi) / scale)
     return y_c, y_t
+
+
+def anneal(agent, steps: int) -> None:
+    """Set both learning rates of an :class:`pppo_lite.sdqn.SDQNAgent` to their share
+    1 - steps/total_steps (``anneal_lr``)."""
+    frac = max(1.0 - steps / agent.cfg.total_steps, 0.0)
+    for opt, lr in ((agent.q_opt, agent.cfg.value_lr), (agent.pi_opt, agent.cfg.policy_lr)):
+        for g in opt.param_groups:
+            g["lr"] = lr * frac
