@@ -296,6 +296,7 @@ class ConstrainedVectorEnv(VectorWrapper):
         self._obs = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._steps = 0
+        self._zero_cache: dict = {}
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -306,14 +307,15 @@ class ConstrainedVectorEnv(VectorWrapper):
 
     def step(self, actions):
         next_obs, reward, terminated, truncated, info = self.env.step(actions)
-        # one sum of everything on every step (a few microseconds, against the tens of a step);
-        # NaN or inf anywhere makes it non-finite, and only then are the culprits looked for
+        # one product with zeros per array on every step (about 2 us, against the tens of a
+        # step): 0 * x is NaN exactly where x is NaN or inf, never an overflow or a warning, and
+        # only then are the culprits looked for
         try:
-            total = float(np.add.reduce(reward, axis=None, dtype=np.float64)) \
-                + float(np.add.reduce(next_obs, axis=None, dtype=np.float64))
-        except (TypeError, ValueError):      # e.g. a Dict observation: look at each array
-            total = math.nan
-        if not total - total == 0.0:
+            finite = math.isfinite(np.vdot(next_obs, self._zeros(next_obs))
+                                   + np.vdot(reward, self._zeros(reward)))
+        except (TypeError, ValueError, AttributeError):   # e.g. a Dict observation: each array
+            finite = False
+        if not finite:
             self._check_finite(reward, next_obs)
         c = self.cost_fn(self._obs, actions, next_obs, info)
         if type(c) is not np.ndarray or c.dtype.kind not in "biuf":
@@ -337,6 +339,14 @@ class ConstrainedVectorEnv(VectorWrapper):
         self._obs = next_obs
         self._steps += 1
         return next_obs, reward, terminated, truncated, info
+
+    def _zeros(self, x) -> np.ndarray:
+        """Zeros of ``x``'s size and dtype, made once per kind of array."""
+        key = (x.size, x.dtype)
+        z = self._zero_cache.get(key)
+        if z is None:
+            z = self._zero_cache[key] = np.zeros(x.size, dtype=x.dtype)
+        return z
 
     def _check_finite(self, reward, next_obs) -> None:
         """Raise ValueError naming the sub-envs whose reward or observation is not finite."""
