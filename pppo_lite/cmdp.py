@@ -296,7 +296,7 @@ class ConstrainedVectorEnv(VectorWrapper):
         self._obs = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._steps = 0
-        self._zero_cache: dict = {}
+        self._zero_obs = self._zero_rew = np.zeros(0)   # zeros like the last checked arrays
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -311,10 +311,10 @@ class ConstrainedVectorEnv(VectorWrapper):
         # step): 0 * x is NaN exactly where x is NaN or inf, never an overflow or a warning, and
         # only then are the culprits looked for
         try:
-            finite = math.isfinite(np.vdot(next_obs, self._zeros(next_obs))
-                                   + np.vdot(reward, self._zeros(reward)))
-        except (TypeError, ValueError, AttributeError):   # e.g. a Dict observation: each array
-            finite = False
+            finite = math.isfinite(np.vdot(next_obs, self._zero_obs)
+                                   + np.vdot(reward, self._zero_rew))
+        except (TypeError, ValueError, AttributeError):   # first step, or a Dict observation
+            finite = self._refresh_zeros(next_obs, reward)
         if not finite:
             self._check_finite(reward, next_obs)
         c = self.cost_fn(self._obs, actions, next_obs, info)
@@ -340,13 +340,16 @@ class ConstrainedVectorEnv(VectorWrapper):
         self._steps += 1
         return next_obs, reward, terminated, truncated, info
 
-    def _zeros(self, x) -> np.ndarray:
-        """Zeros of ``x``'s size and dtype, made once per kind of array."""
-        key = (x.size, x.dtype)
-        z = self._zero_cache.get(key)
-        if z is None:
-            z = self._zero_cache[key] = np.zeros(x.size, dtype=x.dtype)
-        return z
+    def _refresh_zeros(self, next_obs, reward) -> bool:
+        """Make the zeros of the fast check like ``next_obs`` and ``reward`` and check with them;
+        False (look at each array) where they are not plain arrays."""
+        try:
+            self._zero_obs = np.zeros(next_obs.size, dtype=next_obs.dtype)
+            self._zero_rew = np.zeros(reward.size, dtype=reward.dtype)
+            return math.isfinite(np.vdot(next_obs, self._zero_obs)
+                                 + np.vdot(reward, self._zero_rew))
+        except (TypeError, ValueError, AttributeError):
+            return False
 
     def _check_finite(self, reward, next_obs) -> None:
         """Raise ValueError naming the sub-envs whose reward or observation is not finite."""
