@@ -7,8 +7,9 @@ import pytest
 import torch
 
 import pppo_lite
-from pppo_lite import core, dqn
-from pppo_lite.dqn import DQNConfig, ReplayBuffer, td_target
+from pppo_lite import core, dqn, replay
+from pppo_lite.dqn import DQNConfig, td_target
+from pppo_lite.replay import ReplayBuffer
 
 
 # ----------------------------------------------------------------------- TD target
@@ -157,7 +158,7 @@ def test_callback_stops_after_its_iteration_and_the_agent_is_returned():
 
 
 def test_episode_log_row_is_the_common_row_of_every_finished_episode():
-    log = dqn.EpisodeLog()
+    log = replay.EpisodeLog()
     empty = np.zeros((0, 0))
     for ret in ([1.0, 3.0], [], [5.0]):
         r = np.array(ret)

@@ -17,7 +17,7 @@ import torch
 from gymnasium import spaces
 
 import pppo_lite
-from pppo_lite import cmdp, core, cpo, pppo
+from pppo_lite import cmdp, core, cpo, networks, pppo
 from pppo_lite.envs import HORIZON_IN_TASK
 from pppo_lite.fast import cpo as fast_cpo
 
@@ -146,7 +146,7 @@ def chain_estimates(estimator: str, task_horizon, fast: bool):
     gen = torch.Generator().manual_seed(0)
     rng = np.random.default_rng(1)
     if estimator == "pppo":
-        agent = pppo.PPPOAgent(2, 2, (4, 4), gen)
+        agent = networks.PPPOAgent(2, 2, (4, 4), gen)
         agent.values = lambda obs, time_left=None: (obs @ V_R, obs @ V_C)   # critics held fixed
         policy, params = agent.policy, agent.policy_parameters()
         cfg = pppo.PPPOConfig(gae_lambda=1.0, cost_gae_lambda=1.0, fast=fast)

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 import pppo_lite
-from pppo_lite import core, pppo
+from pppo_lite import core, pppo, pppo_extensions
 from pppo_lite.core import flat_grad, flat_params, set_flat_params
-from pppo_lite.pppo import (PPPOConfig, PPPOAgent, predicted_cost, prepare_batch,
-                            project_half_space, project_half_space_metric)
+from pppo_lite.pppo import (PPPOConfig, predicted_cost, prepare_batch, project_half_space,
+                            project_half_space_metric)
 
 
 # ----------------------------------------------------------------------- a tiny CMDP
@@ -451,7 +451,8 @@ def test_kl_projection_uses_the_gaussian_kl():
     g = torch.as_tensor(rng.normal(size=theta_k.numel()), dtype=torch.float32)
     damping = 0.1
     data = types.SimpleNamespace(obs=obs)
-    d = pppo.kl_direction(agent, data, g, pppo.policy_at(agent, data), damping=damping, iters=200)
+    d = pppo_extensions.kl_direction(agent, data, g, pppo.policy_at(agent, data), damping=damping,
+                                     iters=200)
     with torch.no_grad():
         mu_k, log_std_k = agent.policy.dist_params(obs)
     old = torch.distributions.Normal(mu_k.double(), log_std_k.exp().double())
