@@ -1298,9 +1298,10 @@ class GaussianPolicy(nn.Module):
         return -(0.5 * z.pow(2) + log_std + 0.5 * _LOG_2PI).sum(-1)
 
     def entropy(self, obs: torch.Tensor) -> torch.Tensor:
-        """Return the entropy sum_j [log sigma_j + (1 + log(2 pi))/2], shape (B,)."""
-        mu, log_std = self.dist_params(obs)
-        return (log_std + 0.5 * (1.0 + _LOG_2PI)).sum(-1)
+        """Return the entropy sum_j [log sigma_j + (1 + log(2 pi))/2], shape (B,). sigma does
+        not depend on s, so no forward pass of the mean network is needed."""
+        per_state = (self.log_std + 0.5 * (1.0 + _LOG_2PI)).sum(-1)
+        return per_state.expand(obs.shape[:-1])
 
     def kl(self, obs: torch.Tensor, old_params: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         """Return KL(pi_old(.|s) || pi(.|s)) per state, shape (B,).
