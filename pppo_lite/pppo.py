@@ -342,9 +342,9 @@ def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cos
     info = dict(safe=float(safe), target=target, projected=0.0, proj_length=0.0, fallback=0.0,
                 entropy=float(core.entropy(dist_k, agent.continuous)), clip_frac=math.nan,
                 approx_kl=math.nan, surrogate=math.nan)
-    if safe:                                                          # PPO-clip, then project
+    if safe or cfg.unsafe_step == "project":                          # PPO-clip, then project
         direction = g_c if cfg.projection != "kl" else kl_direction(
-            agent, data, g_c, dist_k, cfg.kl_damping, cfg.cg_iters)
+            agent, data, g_c, dist_k, cfg.kl_damping, cfg.cg_iters, cfg.fisher_subsample)
         obj, clip_info = ops.ppo_clip_steps(agent, policy_opt, data, cfg, iteration)
         info.update(surrogate=obj, clip_frac=clip_info["clip_frac"],
                     approx_kl=clip_info["approx_kl"])

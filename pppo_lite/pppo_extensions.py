@@ -22,6 +22,16 @@ report's 5 episodes per batch:
 * **what the critics see**: with gamma = 1 and a horizon that ends the task, the value of a state
   depends on how many steps are left; ``critic_time`` gives the value heads 1 - t/H, as sDQN's
   critics have it;
+* **the step when the batch is unsafe**: Eq. (P3) moves along -g_C alone, so no iteration above
+  C_max improves the reward, and a task whose initial policy is far above C_max spends most of
+  its iterations there. ``unsafe_step="project"`` takes the PPO-clip steps and the projection in
+  those iterations too, as PCPO does (Yang et al. 2020, Section 4): the half-space of Eq. (P1)
+  is not empty when theta_k lies outside it, and projecting onto it asks the linear model for
+  the whole excess J[C] - target, which ``max_kl`` and ``max_step`` then cut to a step the model
+  can be trusted for;
+* **the Fisher matrix on a large batch**: ``fisher_subsample`` estimates the KL projection's
+  Fisher matrix on a share of the batch's states, as CPO's code does, since each of its
+  conjugate-gradient products costs two backward passes over the states it is estimated on;
 * ``ent_coef``, PPO's entropy bonus (Schulman et al. 2017, Eq. 9), which the report does not use.
 
 ``benchmarks/NOTES_pppo.md`` and ``benchmarks/NOTES_fidelity.md`` have the measurements behind
@@ -58,6 +68,9 @@ class PPPOExtensions:
     """rho: a safe batch above the target is asked to close only rho of the gap; in [0, 1]."""
     cost_deadband: float = 0.0
     """b: the part of that gap (units of J[C]) never asked for (0: the plain target)."""
+    unsafe_step: str = "fallback"
+    """When J[C] > C_max: "fallback" (Eq. P3, the report) or "project" (PPO-clip and the
+    projection, as in a safe iteration)."""
     max_kl: float | None = None
     """delta: shrink the step towards theta_k until mean KL(pi_k || pi_k+1) <= delta, since the
     linear model of Eq. (P1) holds only near pi_k (None: off); typical 0.005-0.05."""
@@ -75,14 +88,22 @@ class PPPOExtensions:
     """Damping added to the Fisher matrix of the KL projection (H + damping I)."""
     cg_iters: int = 10
     """Conjugate-gradient iterations for H^{-1} g_C in the KL projection."""
+    fisher_subsample: float = 1.0
+    """Share of the batch's states the KL projection's Fisher matrix is estimated on (every
+    round(1/share)-th state; 1: all), as CPO's ``fisher_subsample``; in (0, 1]."""
 
     def __post_init__(self):
-        core.check_fields(self, counts=("cg_iters", "cost_se_window"), unit=("cost_recovery",),
+        core.check_fields(self, counts=("cg_iters", "cost_se_window"),
+                          unit=("cost_recovery", "fisher_subsample"), positive=("fisher_subsample",),
                           nonnegative=("cost_margin_se", "cost_deadband", "ent_coef", "kl_damping"),
                           optional_positive=("max_step", "max_kl"))
         if not (isinstance(self.cost_margin, (int, float)) and 0 <= self.cost_margin < 1):
             raise ValueError(f"cost_margin must lie in [0, 1), got {self.cost_margin!r}")
         core.check_choice("projection", self.projection, ("l2", "kl", "none"))
+        core.check_choice("unsafe_step", self.unsafe_step, ("fallback", "project"))
+        if self.unsafe_step == "project" and self.projection == "none":
+            raise ValueError('unsafe_step="project" needs a projection ("l2" or "kl"); with '
+                             'projection="none" nothing would lower the cost')
 
 
 #: The extensions :data:`pppo_lite.pppo.TUNED_PRESET` switches on (the module docstring says why
@@ -113,11 +134,16 @@ def pooled_cost_se(cost_vars: list, data, window: int) -> tuple[list, float]:
     return cost_vars, math.sqrt(sum(cost_vars) / len(cost_vars) / data.n_episodes)
 
 
-def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k,
-                 damping: float = 0.1, iters: int = 10) -> torch.Tensor:
+def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k, damping: float = 0.1,
+                 iters: int = 10, subsample: float = 1.0) -> torch.Tensor:
     """Return H^{-1} g_C, H (+ damping I) the Fisher matrix of pi at theta_k (``dist_k``, from
-    :func:`pppo_lite.pppo.policy_at`): the direction of PCPO's KL projection (Yang et al. 2020, Eq. 6)."""
-    return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
+    :func:`pppo_lite.pppo.policy_at`): the direction of PCPO's KL projection (Yang et al. 2020,
+    Eq. 6). ``subsample`` < 1 estimates H on every round(1/subsample)-th state of the batch."""
+    stride = max(1, round(1.0 / subsample))
+    if stride == 1:
+        return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
+    return core.conjugate_gradient(core.fisher_product(agent.policy, data.obs[::stride], damping),
+                                   cost_grad, iters)
 
 
 def step_kl(agent, data, dist_k) -> float:

@@ -317,6 +317,29 @@ def test_fallback_step_lowers_the_cost():
     assert abs((J1 - J0) - (pred - data.cost_return)) < 0.5 * abs(pred - data.cost_return)
 
 
+@pytest.mark.parametrize("projection", ["l2", "kl"])
+def test_unsafe_step_project_takes_the_ppo_steps_and_projects_from_outside(projection):
+    """With unsafe_step="project" a batch above C_max takes no fallback step: the PPO-clip steps,
+    then the projection onto the half-space of Eq. (P1), which theta_k lies outside of."""
+    env = ChainCMDP(500, horizon=3, rew=(0.0, 1.0), cost=(0.0, 1.0), gamma=1.0)
+    cfg = PPPOConfig(policy_iters=10, policy_lr=0.05, projection=projection, unsafe_step="project")
+    agent, data, info = _iteration(env, cfg, lambda d: 0.8 * d.cost_return)
+    C, J = 0.8 * data.cost_return, data.cost_return
+    g, th_k, th_ppo = info["cost_grad"], info["theta_k"], info["theta_ppo"]
+    assert info["safe"] == 0 and info["fallback"] == 0 and info["projected"] == 1
+    assert info["clip_frac"] > 0 and not torch.equal(th_ppo, th_k)      # PPO steps were taken
+    assert predicted_cost(info["theta_new"], th_k, g, J) == pytest.approx(C, abs=1e-4)
+    assert torch.equal(flat_params(agent.policy), info["theta_new"])
+    if projection == "l2":      # the Euclidean projection of theta_PPO, by an independent solver
+        want = cvxpy_projection(th_ppo.double().numpy(), th_k.double().numpy(),
+                                g.double().numpy(), J, C)
+        np.testing.assert_allclose(info["theta_new"].numpy(), want, atol=1e-4)
+    # the default keeps Eq. (P3): the same batch takes the fallback step
+    _, _, fb = _iteration(env, dataclasses.replace(cfg, unsafe_step="fallback"),
+                          lambda d: 0.8 * d.cost_return)
+    assert fb["fallback"] == 1 and fb["projected"] == 0
+
+
 # ----------------------------------------------------------------------- the network
 def test_agent_architecture_is_the_reports():
     env = ChainCMDP(1)
@@ -375,7 +398,11 @@ def test_config_rejects_bad_values():
                     (dict(cost_margin=-1), "cost_margin"), (dict(episodes_per_batch=0), "episodes"),
                     (dict(cost_recovery=1.5), "cost_recovery"),
                     (dict(ent_coef=-0.1), "ent_coef"), (dict(cost_margin=1.0), "cost_margin"),
-                    (dict(cost_deadband=-1.0), "cost_deadband")]:
+                    (dict(cost_deadband=-1.0), "cost_deadband"),
+                    (dict(unsafe_step="skip"), "unsafe_step"),
+                    (dict(unsafe_step="project", projection="none"), "needs a projection"),
+                    (dict(fisher_subsample=0.0), "fisher_subsample"),
+                    (dict(fisher_subsample=1.5), "fisher_subsample")]:
         with pytest.raises(ValueError, match=msg):
             PPPOConfig(**kw)
     with pytest.raises(TypeError, match="PPPOConfig"):
@@ -439,9 +466,11 @@ def test_box_agent_is_a_gaussian_head_on_the_shared_layer():
                         PPPOConfig(), core.make_generators(0)[1])
 
 
-def test_kl_projection_uses_the_gaussian_kl():
+@pytest.mark.parametrize("subsample", [1.0, 0.25])
+def test_kl_projection_uses_the_gaussian_kl(subsample):
     """H^{-1} g_C of the KL projection against a Fisher matrix built independently: the Hessian of
-    torch.distributions' Gaussian KL, by torch.autograd.functional.hessian."""
+    torch.distributions' Gaussian KL, by torch.autograd.functional.hessian; with ``subsample``
+    0.25 the Hessian over every 4th state."""
     env, agent = _box_agent(seed=2)
     rng = np.random.default_rng(0)
     obs = torch.as_tensor(rng.normal(size=(64, env.single_observation_space.shape[0])),
@@ -452,7 +481,8 @@ def test_kl_projection_uses_the_gaussian_kl():
     damping = 0.1
     data = types.SimpleNamespace(obs=obs)
     d = pppo_extensions.kl_direction(agent, data, g, pppo.policy_at(agent, data), damping=damping,
-                                     iters=200)
+                                     iters=200, subsample=subsample)
+    obs = obs[::round(1 / subsample)]
     with torch.no_grad():
         mu_k, log_std_k = agent.policy.dist_params(obs)
     old = torch.distributions.Normal(mu_k.double(), log_std_k.exp().double())
