@@ -1266,10 +1266,12 @@ def cpo_paper_params(task: str, batch_steps: int = CPO_PAPER_BATCH) -> dict[str,
     task's horizon, the paper's (64, 32) tanh policy, gamma = 0.995 (the task's), GAE lambda
     0.95 for the reward and 1 for the cost, CPO's KL bound delta = 0.01 with the Fisher products
     on a fifth of the batch (all as the paper's code sets them). PPPO runs
-    :data:`pppo_lite.pppo.TUNED_PRESET` with a larger fallback step gamma_s = 0.2 (Eq. P3's plain
-    gradient step is in the cost's units, tiny on Gather's C_max = 0.1; chosen on seed 100, which
-    no figure shows); PPO's epochs and minibatches are ours (the paper's unconstrained agent is
-    TRPO)."""
+    :data:`pppo_lite.pppo.TUNED_PRESET` with three of its extensions for a task that starts far
+    above C_max: the PPO-clip steps and the projection also in unsafe iterations
+    (``unsafe_step="project"``, where Eq. P3 would improve no reward), projected in the KL metric
+    with the Fisher matrix on a fifth of the batch, as CPO's, and 20 PPO-clip steps per batch
+    (chosen on seed 100, which no figure shows); PPO's epochs and minibatches are ours (the
+    paper's unconstrained agent is TRPO)."""
     if task not in CPO_PAPER_TASKS:
         raise ExperimentError(f"unknown CPO-paper task {task!r}; known: {', '.join(CPO_PAPER_TASKS)}")
     core.check_int("batch_steps", batch_steps)
@@ -1287,7 +1289,8 @@ def cpo_paper_params(task: str, batch_steps: int = CPO_PAPER_BATCH) -> dict[str,
         "lagrangian": dict(net, episodes_per_batch=episodes, activation="tanh",
                            lagrange_lr=LAGRANGE_LR[task]),
         "pppo": dict(tuned, **net, episodes_per_batch=episodes, cost_gae_lambda=1.0,
-                     fallback_lr=0.2),
+                     unsafe_step="project", projection="kl", fisher_subsample=0.2,
+                     policy_iters=20),
         "ppo": dict(net, num_envs=episodes, n_steps=spec.horizon, gamma=spec.gamma,
                     epochs=5, minibatch_size=min(4096, episodes * spec.horizon)),
     }

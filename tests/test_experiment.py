@@ -392,6 +392,8 @@ def test_cpo_paper_specs_take_the_papers_batch_network_and_discount():
         assert cpo_cfg["delta"] == 0.01 and cpo_cfg["fisher_subsample"] == 0.2
         assert cpo_cfg["gae_lambda"] == 0.95 and cpo_cfg["cost_gae_lambda"] == 1.0
         assert specs[-1].config["gamma"] == spec.gamma == 0.995       # PPO's own discount
+        pppo_cfg = next(s.config for s in specs if s.algo == "pppo")     # builds, and projects
+        assert ex.make_config("pppo", env_id, 0, **pppo_cfg).unsafe_step == "project"
     small = ex.cpo_paper_specs("cpo-gather", ["cpo"], [0], iterations=3, batch_steps=150)
     assert small[0].config["episodes_per_batch"] == 10 and small[0].config["iterations"] == 3
     with pytest.raises(ex.ExperimentError, match="cpo-circle"):
