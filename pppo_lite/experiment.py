@@ -746,6 +746,12 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
             proc.terminate()
     for proc in procs:
         proc.join(timeout=5)
+    # The pool's manager thread closes its wake-up pipe once it sees the workers gone; at exit
+    # Python wakes it through that pipe, and a close racing that wake-up fails with EBADF
+    # (CPython 3.11). Let it finish here, while nothing else touches the pipe.
+    manager = getattr(pool, "_executor_manager_thread", None)
+    if manager is not None:
+        manager.join(timeout=5)
 
 
 def run_all(specs: Sequence[RunSpec], out_dir: str | os.PathLike, backend: str = "process",
