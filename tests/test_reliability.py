@@ -107,7 +107,8 @@ def test_other_criteria_recompute_the_metrics_of_a_saved_run(tmp_path):
 
 # ----------------------------------------------------------------------- 2-3. signals
 SWEEP_SCRIPT = textwrap.dedent("""
-    import sys
+    import faulthandler, signal, sys
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # a test that hangs asks for stacks
     sys.path.insert(0, {tests!r})
     from pppo_lite import experiment as ex
     from pppo_lite.cli import main
@@ -182,7 +183,18 @@ def test_an_interrupt_keeps_the_finished_runs_and_exits_promptly(tmp_path, sig):
             os.killpg(proc.pid, sig)        # what Ctrl-C in a terminal does
         else:
             os.kill(proc.pid, sig)          # `kill PID`: the parent only
-        _, err = proc.communicate(timeout=30)
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            exited = proc.poll()
+            if exited is None:
+                os.kill(proc.pid, signal.SIGUSR1)       # the sweep's stacks, to stderr
+                time.sleep(1.0)
+            living = [p for p in worker_pids(log) if alive(p)]
+            kill_all(proc, log)
+            _, err = proc.communicate()
+            pytest.fail(f"the sweep did not stop within 30 s (exit status {exited}; workers "
+                        f"alive: {living}); its stderr:\n{err}")
         took = time.monotonic() - t0
         workers_gone = wait_for(lambda: not any(alive(p) for p in worker_pids(log)), timeout=5)
     finally:
