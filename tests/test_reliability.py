@@ -109,6 +109,9 @@ def test_other_criteria_recompute_the_metrics_of_a_saved_run(tmp_path):
 SWEEP_SCRIPT = textwrap.dedent("""
     import faulthandler, signal, sys
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a test that hangs asks for stacks
+    # Ctrl-C as in a terminal: a test runner started as a background job of a script inherits
+    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.path.insert(0, {tests!r})
     from pppo_lite import experiment as ex
     from pppo_lite.cli import main
