@@ -886,6 +886,13 @@ def fisher_solve(policy: nn.Module, obs: torch.Tensor, dist_k, vec: torch.Tensor
     return conjugate_gradient(fvp, vec, iters)
 
 
+def fisher_states(obs: torch.Tensor, share: float) -> torch.Tensor:
+    """Return the states a Fisher matrix is estimated on when only ``share`` of the batch is
+    used (CPO's ``subsample_factor``): every round(1/share)-th state, a fixed subset, so a
+    seeded run stays deterministic."""
+    return obs[::max(1, round(1.0 / share))]
+
+
 MAX_BACKTRACKS = 12
 """Halvings of a step before a KL bound gives up (0.5^12: the step is then ~2e-4 of its size)."""
 

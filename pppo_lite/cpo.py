@@ -348,8 +348,7 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     b = core.flat_grad(surr_cost, params)                          #         b = grad L_C
     core.check_finite("reward gradient g", g, iteration)
     core.check_finite("cost gradient b", b, iteration)
-    stride = max(1, round(1.0 / fisher_subsample))
-    fvp = impl.fisher_product(policy, obs[::stride], damping)       # v -> (H + damping I) v
+    fvp = impl.fisher_product(policy, core.fisher_states(obs, fisher_subsample), damping)
     sol = solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters)   # steps 4-5
     x = sol.step
     kl_model = 0.5 * float(x @ fvp(x))               # before the graph's weights move

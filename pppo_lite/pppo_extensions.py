@@ -139,11 +139,12 @@ def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k, damping: float = 
     """Return H^{-1} g_C, H (+ damping I) the Fisher matrix of pi at theta_k (``dist_k``, from
     :func:`pppo_lite.pppo.policy_at`): the direction of PCPO's KL projection (Yang et al. 2020,
     Eq. 6). ``subsample`` < 1 estimates H on every round(1/subsample)-th state of the batch."""
-    stride = max(1, round(1.0 / subsample))
-    if stride == 1:
+    obs = core.fisher_states(data.obs, subsample)
+    if obs.shape[0] == data.obs.shape[0]:
         return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
-    return core.conjugate_gradient(core.fisher_product(agent.policy, data.obs[::stride], damping),
-                                   cost_grad, iters)
+    # dist_k holds pi_k on every state of the batch; the product form needs no pi_k at all
+    return core.conjugate_gradient(core.fisher_product(agent.policy, obs, damping), cost_grad,
+                                   iters)
 
 
 def step_kl(agent, data, dist_k) -> float:
