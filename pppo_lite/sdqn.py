@@ -117,7 +117,9 @@ class SDQNConfig(SDQNExtensions):
     """TD loss of the Q-networks: "huber" or "mse" (on values in units of H)."""
     fast: bool = True
     """Solve Eq. (3.3) for all states at once (:func:`pppo_lite.fast.sdqn.solve_lp`), not state
-    by state (:func:`solve_lp`); the same answers to float rounding."""
+    by state (:func:`solve_lp`), and take the Q-learning steps on the three Q-networks stacked
+    (:class:`pppo_lite.fast.sdqn.QUpdate`), not through autograd (:func:`update_q`); the same
+    steps to float32 rounding."""
 
     def __post_init__(self):
         core.check_fields(self, counts=("total_steps", "num_envs", "buffer_size", "batch_size",
@@ -375,6 +377,7 @@ def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -
     clock, collector, episodes = core.Stopwatch(), core.StepCollector(env, rng), EpisodeLog()
     record = EpisodeRecord(cfg.eps_x0_samples, obs_dim, gamma)
     record.add_x0(collector.obs)                        # the first episodes' x0
+    q_step = fast_sdqn.QUpdate(agent) if cfg.fast else update_q                  # Eqs. (3.1), (3.4)
     updates, policy_updates, q_losses = 0, 0, []
     for k in core.iterate(-(-cfg.total_steps // cfg.policy_interval), progress, "sDQN"):
         row_end = min((k + 1) * cfg.policy_interval, cfg.total_steps)
@@ -389,7 +392,7 @@ def train(cfg: SDQNConfig, env=None, *, progress: bool = False, callback=None) -
             if steps >= cfg.learning_starts and cfg.anneal_lr:
                 anneal(agent, steps)
             while updates < updates_due(steps, cfg):                        # Eqs. (3.1), (3.4)
-                q_losses.append(update_q(agent, buffer.sample(cfg.batch_size, rng), k))
+                q_losses.append(q_step(agent, buffer.sample(cfg.batch_size, rng), k))
                 updates += 1
             if steps >= row_end:
                 break

@@ -106,16 +106,18 @@ def stopping_time_bounds(t, horizon: int, gamma: float):
 def clip_targets(y_c, y_t, t, horizon: int, gamma: float, scale: float, clip_q_t: bool,
                  cost_bounds):
     """Return (y_C, y_T) held to the ranges a cost-to-go and a stopping time can have (the
-    extensions ``clip_q_t``, ``cost_bounds``); targets in units of ``scale``."""
+    extensions ``clip_q_t``, ``cost_bounds``); targets in units of ``scale``; torch tensors or
+    numpy arrays (all of one kind)."""
     if not clip_q_t and cost_bounds is None:
         return y_c, y_t
+    lib = torch if isinstance(y_c, torch.Tensor) else np
     lo, hi = stopping_time_bounds(t, horizon, gamma)
     if clip_q_t:
-        y_t = torch.minimum(torch.maximum(y_t, lo / scale), hi / scale)
+        y_t = lib.minimum(lib.maximum(y_t, lo / scale), hi / scale)
     if cost_bounds is not None:
         c_lo, c_hi = cost_bounds
-        y_c = torch.minimum(torch.maximum(y_c, torch.clamp(c_lo * hi, max=c_lo) / scale),
-                            torch.clamp(c_hi * hi, min=c_hi) / scale)
+        y_c = lib.minimum(lib.maximum(y_c, lib.clip(c_lo * hi, None, c_lo) / scale),
+                          lib.clip(c_hi * hi, c_hi, None) / scale)
     return y_c, y_t
 
 

@@ -1,10 +1,16 @@
 """sDQN's fast layer (pppo_lite.fast.sdqn) held equal to the readable reference in sdqn."""
+import copy
 import dataclasses
+import math
+import pickle
 
 import numpy as np
 import pytest
+import torch
 
-from pppo_lite import sdqn
+import pppo_lite
+from pppo_lite import cmdp, core, sdqn
+from pppo_lite.replay import TimedReplayBuffer
 from pppo_lite.fast import sdqn as fast_sdqn
 from test_sdqn import random_instances
 
@@ -30,12 +36,83 @@ def test_batched_lp_is_the_per_state_lp_bit_for_bit(n_act):
     np.testing.assert_array_equal(p1, p2)
 
 
-def test_training_with_the_reference_lp_gives_the_same_history():
-    """cfg.fast switches the LP only: the same run with either solver is the same run."""
+def _agent_and_buffer(seed=0, **fields):
+    """An sDQN agent on the 9-action Point-Circle and a replay buffer of 400 of its transitions."""
+    cfg = sdqn.SDQNConfig(env_id="pppo_lite/PointCircleDiscrete-v0", **fields)
+    rng, gen = core.make_generators(seed)
+    env = pppo_lite.make_vec(cfg.env_id, 4)
+    obs_dim, n_act = env.single_observation_space.shape[0], int(env.single_action_space.n)
+    horizon = cmdp.spec_of(cfg.env_id).horizon
+    agent = sdqn.SDQNAgent(obs_dim, n_act, cfg, horizon, cmdp.cost_limit_of(env), 0.99, gen)
+    buf = TimedReplayBuffer(1000, obs_dim, 4, horizon)
+    collector = core.StepCollector(env, rng)
+    for _ in range(100):
+        buf.store(collector.collect(lambda o: agent.act(o, buf.t_now, horizon, rng), 1))
+    return agent, buf
+
+
+def _max_diff(nets_a, nets_b) -> float:
+    return max(float((pa - pb).detach().abs().max()) for na, nb in zip(nets_a, nets_b)
+               for pa, pb in zip(na.parameters(), nb.parameters()))
+
+
+@pytest.mark.parametrize("fields, eps", [
+    ({}, 0.3),                                                  # the defaults, a binding LP
+    ({}, -0.2),                                                 # recovery: Q_L = Q_C
+    ({"double_q": False, "loss": "mse", "cost_bounds": None, "clip_q_t": False}, math.inf),
+    ({"max_grad_norm": 0.05, "tau": 1.0}, 0.1),                 # every step clipped; hard copies
+    ({"activation": "tanh", "hidden_sizes": (16, 8, 12)}, 0.2),
+])
+def test_stacked_q_step_is_the_autograd_step(fields, eps):
+    """25 steps of :class:`fast_sdqn.QUpdate` and of the autograd reference ``sdqn.update_q`` on
+    the same minibatches from copies of one agent: the same losses, online and target weights to
+    float32 rounding (numpy and torch sum the matrix products in different orders), including a
+    learning rate changed on ``q_opt`` midway (``anneal_lr``). A wrong derivative, Adam moment,
+    clip or Polyak weight is off by far more than 1e-5 after 25 steps."""
+    ref, buf = _agent_and_buffer(**fields)
+    fast = copy.deepcopy(ref)
+    ref.eps = fast.eps = eps
+    step = fast_sdqn.QUpdate(fast)
+    rng = np.random.default_rng(1)
+    for k in range(25):
+        if k == 12:
+            for agent in (ref, fast):
+                agent.q_opt.param_groups[0]["lr"] = 3e-4
+        mb = buf.sample(128, rng)
+        for y_ref, y_fast in zip(ref.targets(mb), step.targets(fast, mb)):
+            np.testing.assert_allclose(y_fast, y_ref.numpy(), rtol=1e-5, atol=1e-6)
+        loss_ref, loss_fast = sdqn.update_q(ref, mb, k), step(fast, mb, k)
+        assert loss_fast == pytest.approx(loss_ref, rel=1e-5, abs=1e-7)
+    online = lambda a: (a.q_r, a.q_c, a.q_t)                             # noqa: E731
+    target = lambda a: (a.q_r_target, a.q_c_target, a.q_t_target)        # noqa: E731
+    moved = _max_diff(online(ref), online(_agent_and_buffer(**fields)[0]))
+    assert moved > 1e-3                                                  # the steps did move them
+    assert _max_diff(online(ref), online(fast)) < 1e-5
+    assert _max_diff(target(ref), target(fast)) < 1e-5
+
+
+def test_the_stacked_networks_are_the_agents_networks():
+    """After stacking, the torch networks read the stacked vector: an update of it shows in
+    ``net(x)``, deep copies and pickles are independent working networks, and ``fast=True``
+    training uses the stacked step (``fast=False`` the autograd one) with a finite history."""
+    agent, buf = _agent_and_buffer()
+    step = fast_sdqn.QUpdate(agent)
+    feat = buf.sample(16, np.random.default_rng(0))["feat"]
+    before = agent.q_c(feat).detach().clone()
+    step(agent, buf.sample(128, np.random.default_rng(1)), 0)
+    after = agent.q_c(feat).detach()
+    assert not torch.equal(before, after)
+    np.testing.assert_allclose(after.numpy(), fast_sdqn._forward(step.views, step.acts,
+                                                                feat.numpy())[1], rtol=1e-5,
+                               atol=1e-6)
+    clone = pickle.loads(pickle.dumps(copy.deepcopy(agent.q_c)))
+    step.flat[:] = 0.0                                      # the copies keep their own weights
+    assert torch.equal(clone(feat), after) and not torch.equal(agent.q_c(feat), after)
     cfg = sdqn.SDQNConfig(seed=2, total_steps=600, learning_starts=150, baseline_steps=50,
                           policy_interval=150, policy_iters=4, batch_size=32,
                           hidden_sizes=(16,), train_every=4)
     fast, ref = sdqn.train(cfg), sdqn.train(dataclasses.replace(cfg, fast=False))
     assert fast.agent.solve_lp is fast_sdqn.solve_lp and ref.agent.solve_lp is sdqn.solve_lp
-    assert fast["policy_updates"].max() >= 2 and np.isfinite(fast.last("eps"))
-    assert fast.same_as(ref) and fast.meta["ep_return"] == ref.meta["ep_return"]
+    for hist in (fast, ref):
+        assert hist["policy_updates"].max() >= 2 and np.isfinite(hist.last("eps"))
+        assert np.isfinite(hist["q_loss"][1:]).all()
