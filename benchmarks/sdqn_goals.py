@@ -13,7 +13,9 @@
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/sdqn_goals.py [--seeds 0 1 2 3 4]
 [--skip-training]``
 
-Measured (default SDQNConfig: Q_R undiscounted (reward_gamma=None, the env's gamma 1), eps_k
+Measured with the autograd Q step (``sdqn.update_q``); since ``fast.sdqn.QUpdate`` replaced it in
+training every History moved (float32 rounding), and the fresh seeds 100-109 are in
+``benchmarks/NOTES_sdqn.md``. Then (default SDQNConfig: Q_R undiscounted (reward_gamma=None, the env's gamma 1), eps_k
 from the latest 10 episodes, lr annealed, Q_T and Q_C targets clipped to their known ranges
 (clip_q_t=True, cost_bounds=(0.0, 1.0)), double_q=True; a loaded 2-core machine, so the times
 are not measurements), last-100 returns / costs:
