@@ -62,6 +62,7 @@ def _max_diff(nets_a, nets_b) -> float:
     ({"double_q": False, "loss": "mse", "cost_bounds": None, "clip_q_t": False}, math.inf),
     ({"max_grad_norm": 0.05, "tau": 1.0}, 0.1),                 # every step clipped; hard copies
     ({"activation": "tanh", "hidden_sizes": (16, 8, 12)}, 0.2),
+    ({"activation": "sigmoid", "hidden_sizes": (32,)}, 0.2),
 ])
 def test_stacked_q_step_is_the_autograd_step(fields, eps):
     """25 steps of :class:`fast_sdqn.QUpdate` and of the autograd reference ``sdqn.update_q`` on

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from pppo_lite import core
-from pppo_lite.fast.nets import numpy_forward
+from pppo_lite.fast.nets import _sigmoid, numpy_forward
 from pppo_lite.sdqn_extensions import clip_targets
 
 __all__ = ["solve_lp", "QUpdate"]
@@ -79,6 +79,7 @@ def solve_lp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
 # --------------------------------------------------------------------------------------------
 _ACT = {nn.ReLU: (lambda z: np.maximum(z, 0.0), lambda h: (h > 0).astype(np.float32)),
         nn.Tanh: (np.tanh, lambda h: 1.0 - h * h),
+        nn.Sigmoid: (_sigmoid, lambda h: h * (1.0 - h)),
         nn.Identity: (lambda z: z, np.ones_like)}
 """Each activation and its derivative written in terms of its output h."""
 
@@ -91,14 +92,10 @@ def _stack(nets) -> tuple[np.ndarray, list, list]:
     linears = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
     acts = [type(m) for m in nets[0] if not isinstance(m, nn.Linear)]
     if any(a not in _ACT for a in acts) or not all(isinstance(n, nn.Sequential) for n in nets):
-        raise TypeError("the fast Q step needs nn.Sequential MLPs with ReLU/tanh activations")
+        raise TypeError("the fast Q step needs nn.Sequential MLPs (core.mlp's activations)")
     shapes = [(len(nets), *p.shape) for lin in linears[0] for p in (lin.weight, lin.bias)]
     flat = np.zeros(sum(int(np.prod(s)) for s in shapes), dtype=np.float32)
-    views, off = [], 0
-    for s in shapes:
-        n = int(np.prod(s))
-        views.append(flat[off:off + n].reshape(s))
-        off += n
+    views = _split(flat, shapes)
     for i, lin_row in enumerate(zip(*linears)):       # layer i of every net
         for k, lin in enumerate(lin_row):
             for j, p in enumerate((lin.weight, lin.bias)):
@@ -106,6 +103,16 @@ def _stack(nets) -> tuple[np.ndarray, list, list]:
                 view[...] = p.detach().numpy()
                 p.data = torch.from_numpy(view)
     return flat, views, [_ACT[a] for a in acts]
+
+
+def _split(flat: np.ndarray, shapes) -> list[np.ndarray]:
+    """Consecutive views of ``flat`` with the given shapes."""
+    views, off = [], 0
+    for s in shapes:
+        n = int(np.prod(s))
+        views.append(flat[off:off + n].reshape(s))
+        off += n
+    return views
 
 
 def _forward(views, acts, x: np.ndarray, keep: bool = False):
@@ -138,10 +145,7 @@ class QUpdate:
         self.target_flat, self.target_views, _ = _stack(
             (agent.q_r_target, agent.q_c_target, agent.q_t_target))
         self.grad = np.zeros_like(self.flat)
-        self.grad_views, off = [], 0
-        for v in self.views:
-            self.grad_views.append(self.grad[off:off + v.size].reshape(v.shape))
-            off += v.size
+        self.grad_views = _split(self.grad, [v.shape for v in self.views])
         self.exp_avg, self.exp_avg_sq = np.zeros_like(self.flat), np.zeros_like(self.flat)
         self.steps = 0
         group = agent.q_opt.param_groups[0]
