@@ -136,12 +136,12 @@ class QUpdate:
     networks at x', the LP's pi*, the clipped y_C and y_T), the summed Huber (or squared) TD
     losses of the three networks, the gradient clipped to ``max_grad_norm`` in norm, one step of
     torch's Adam rule at the learning rate of ``agent.q_opt`` (so ``anneal_lr`` reaches it), and
-    the Polyak average of the target networks. Built once per agent, before training.
+    the Polyak average of the target networks. Built once per agent, before training; Adam's
+    moments then live here (``exp_avg``, ``exp_avg_sq``), and ``agent.q_opt`` keeps no state.
     """
 
     def __init__(self, agent):
-        self.nets = (agent.q_r, agent.q_c, agent.q_t)
-        self.flat, self.views, self.acts = _stack(self.nets)
+        self.flat, self.views, self.acts = _stack((agent.q_r, agent.q_c, agent.q_t))
         self.target_flat, self.target_views, _ = _stack(
             (agent.q_r_target, agent.q_c_target, agent.q_t_target))
         self.grad = np.zeros_like(self.flat)
