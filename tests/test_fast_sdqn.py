@@ -114,6 +114,7 @@ def test_the_stacked_networks_are_the_agents_networks():
                           hidden_sizes=(16,), train_every=4)
     fast, ref = sdqn.train(cfg), sdqn.train(dataclasses.replace(cfg, fast=False))
     assert fast.agent.solve_lp is fast_sdqn.solve_lp and ref.agent.solve_lp is sdqn.solve_lp
+    assert not fast.agent.q_opt.state and ref.agent.q_opt.state    # which Q step trained them
     for hist in (fast, ref):
         assert hist["policy_updates"].max() >= 2 and np.isfinite(hist.last("eps"))
         assert np.isfinite(hist["q_loss"][1:]).all()

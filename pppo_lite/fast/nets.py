@@ -131,9 +131,15 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return y
 
 
-# For the gradient passes: each activation's forward and its derivative from the *output* y.
-_NUMPY_ACTIVATION_GRADS = {_expit: (_sigmoid, lambda y: y * (1.0 - y)),
-                           np.tanh: (np.tanh, lambda y: 1.0 - y * y)}
+ACTIVATION_GRADS = {nn.Sigmoid: (_sigmoid, lambda y: y * (1.0 - y)),
+                    nn.Tanh: (np.tanh, lambda y: 1.0 - y * y),
+                    nn.ReLU: (lambda x: np.maximum(x, 0), lambda y: (y > 0).astype(y.dtype)),
+                    nn.Identity: (lambda x: x, np.ones_like)}
+"""For the gradient passes, per activation module: its numpy forward and its derivative written
+in terms of its *output* y (what a backward pass has kept)."""
+# numpy_backward's plans name an activation by its acting forward (expit, not _sigmoid)
+_NUMPY_ACTIVATION_GRADS = {_expit: ACTIVATION_GRADS[nn.Sigmoid],
+                           np.tanh: ACTIVATION_GRADS[nn.Tanh]}
 
 
 def numpy_backprop_supported(net: nn.Module) -> bool:

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from pppo_lite import core
-from pppo_lite.fast.nets import _sigmoid, numpy_forward
+from pppo_lite.fast.nets import ACTIVATION_GRADS, numpy_forward
 from pppo_lite.sdqn_extensions import clip_targets
 
 __all__ = ["solve_lp", "QUpdate"]
@@ -77,13 +77,6 @@ def solve_lp(q_r, q_l, pi_k, eps, tol: float = 1e-9) -> tuple[np.ndarray, np.nda
 # --------------------------------------------------------------------------------------------
 # The Q-learning step of Q_R, Q_C, Q_T (Eqs. 3.1, 3.4) on a stacked copy of the three networks
 # --------------------------------------------------------------------------------------------
-_ACT = {nn.ReLU: (lambda z: np.maximum(z, 0.0), lambda h: (h > 0).astype(np.float32)),
-        nn.Tanh: (np.tanh, lambda h: 1.0 - h * h),
-        nn.Sigmoid: (_sigmoid, lambda h: h * (1.0 - h)),
-        nn.Identity: (lambda z: z, np.ones_like)}
-"""Each activation and its derivative written in terms of its output h."""
-
-
 def _stack(nets) -> tuple[np.ndarray, list, list]:
     """Re-home the parameters of ``nets`` (MLPs of one architecture) into one float32 vector,
     layer by layer: return (vector, weights (K, out, in) and biases (K, out) as views of it,
@@ -91,7 +84,8 @@ def _stack(nets) -> tuple[np.ndarray, list, list]:
     of the vector is an update of the networks and ``net(x)`` sees it at once."""
     linears = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
     acts = [type(m) for m in nets[0] if not isinstance(m, nn.Linear)]
-    if any(a not in _ACT for a in acts) or not all(isinstance(n, nn.Sequential) for n in nets):
+    if any(a not in ACTIVATION_GRADS for a in acts) \
+            or not all(isinstance(n, nn.Sequential) for n in nets):
         raise TypeError("the fast Q step needs nn.Sequential MLPs (core.mlp's activations)")
     shapes = [(len(nets), *p.shape) for lin in linears[0] for p in (lin.weight, lin.bias)]
     flat = np.zeros(sum(int(np.prod(s)) for s in shapes), dtype=np.float32)
@@ -102,7 +96,7 @@ def _stack(nets) -> tuple[np.ndarray, list, list]:
                 view = views[2 * i + j][k]
                 view[...] = p.detach().numpy()
                 p.data = torch.from_numpy(view)
-    return flat, views, [_ACT[a] for a in acts]
+    return flat, views, [ACTIVATION_GRADS[a] for a in acts]
 
 
 def _split(flat: np.ndarray, shapes) -> list[np.ndarray]:
