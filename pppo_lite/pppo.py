@@ -343,7 +343,7 @@ def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cos
                 entropy=float(core.entropy(dist_k, agent.continuous)), clip_frac=math.nan,
                 approx_kl=math.nan, surrogate=math.nan)
     if safe or cfg.unsafe_step == "project":                          # PPO-clip, then project
-        direction = g_c if cfg.projection != "kl" else kl_direction(
+        direction = g_c if cfg.projection != "kl" else ops.kl_direction(
             agent, data, g_c, dist_k, cfg.kl_damping, cfg.cg_iters, cfg.fisher_subsample)
         obj, clip_info = ops.ppo_clip_steps(agent, policy_opt, data, cfg, iteration)
         info.update(surrogate=obj, clip_frac=clip_info["clip_frac"],
@@ -380,7 +380,7 @@ def pppo_update(agent: PPPOAgent, policy_opt, value_opt, data: BatchTensors, cos
 #: The readable steps, where pppo_update takes them from when ``cfg.fast`` is off.
 REFERENCE = types.SimpleNamespace(policy_at=policy_at, cost_grad=cost_grad,
                                   ppo_clip_steps=ppo_clip_steps, step_kl=step_kl,
-                                  fit_critics=fit_critics)
+                                  kl_direction=kl_direction, fit_critics=fit_critics)
 
 
 # --------------------------------------------------------------------------------------------

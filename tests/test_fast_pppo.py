@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import pppo_lite
-from pppo_lite import core, pppo
+from pppo_lite import core, pppo, pppo_extensions
 from pppo_lite.fast import pppo as fast_pppo
 from pppo_lite.ppo import clip_surrogate
 from pppo_lite.pppo import PPPOConfig, prepare_batch
@@ -104,3 +104,55 @@ def test_clip_surrogate_grad_by_hand_and_against_autograd():
         fast_pppo.clip_surrogate_grad(lp, lo, la, 0.0)
     with pytest.raises(ValueError, match="one 1-d shape"):
         fast_pppo.clip_surrogate_grad(lp, lo[:-1], la, 0.1)
+
+
+@pytest.mark.parametrize("activation", ["sigmoid", "tanh"])
+def test_fisher_product_and_kl_direction_against_double_backprop(activation):
+    # the numpy J^T (diag p - p p^T) J v against torch's Hessian-vector product of the mean
+    # KL(pi_k || pi_theta) at theta_k, and the CG direction H^{-1} g_C built on each
+    env = pppo_lite.make_vec("CartPoleLeft-v0", 20)
+    rng, gen = core.make_generators(5)
+    cfg = PPPOConfig()
+    agent = pppo.make_agent(env, cfg, gen)
+    if activation == "tanh":                  # the same network with tanh units
+        _swap_activations(agent.policy.logits_net, torch.nn.Tanh)
+    with torch.no_grad():                     # a policy far from uniform: p p^T matters
+        for p in agent.policy.parameters():
+            p.mul_(3.0)
+    batch = core.collect_episodes(env, lambda o: agent.policy.act(o, rng), rng)
+    data = prepare_batch(agent, batch, 1.0, cfg)
+    assert fast_pppo.supports(agent, cfg)
+    fwd = fast_pppo._forward(agent, data)
+    for damping in (0.0, 0.1):
+        ref = core.fisher_product(agent.policy, data.obs, damping)
+        fvp = fast_pppo.fisher_product(fwd, damping)
+        gen_v = torch.Generator().manual_seed(0)
+        for _ in range(3):
+            v = torch.randn(sum(p.numel() for p in agent.policy.parameters()), generator=gen_v)
+            want = ref(v)
+            got = torch.from_numpy(fvp(v.numpy()))
+            assert float(want.norm()) > 1e-3
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6 * float(want.norm()))
+    with pytest.raises(ValueError, match="parameters"):
+        fvp(np.zeros(3, dtype=np.float32))
+    g_c = fast_pppo.cost_grad(agent, data)
+    dist_k = fast_pppo.policy_at(agent, data)
+    want = pppo_extensions.kl_direction(agent, data, g_c, pppo.policy_at(agent, data), 0.1, 10)
+    got = fast_pppo.kl_direction(agent, data, g_c, dist_k, 0.1, 10)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5 * float(want.norm()))
+    # away from theta_k the Hessian is not the Fisher matrix: the reference's product is taken
+    dist_other = dist_k.clone()
+    with torch.no_grad():
+        agent.policy.logits_net[-1][-1].bias.add_(0.3)
+    want = pppo_extensions.kl_direction(agent, data, g_c, dist_other, 0.1, 10)
+    got = fast_pppo.kl_direction(agent, data, g_c, dist_other, 0.1, 10)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=0.0)
+
+
+def _swap_activations(net, new):
+    """Replace every nn.Sigmoid inside ``net`` by ``new()``."""
+    for name, m in net.named_children():
+        if isinstance(m, torch.nn.Sigmoid):
+            setattr(net, name, new())
+        else:
+            _swap_activations(m, new)

@@ -10,13 +10,16 @@ fast                       reference                                   equal to
 :func:`cost_grad`          :func:`pppo_lite.pppo.cost_grad`            float32 rounding
 :func:`ppo_clip_steps`     :func:`pppo_lite.pppo.ppo_clip_steps`       float32 rounding
 :func:`step_kl`            :func:`pppo_lite.pppo_extensions.step_kl`   float32 rounding
+:func:`kl_direction`       :func:`pppo_lite.pppo_extensions.kl_direction`  float32 rounding
 :func:`fit_critics`        :func:`pppo_lite.pppo.fit_critics`          float32 rounding
 :func:`episode_gae`        :func:`pppo_lite.pppo.episode_advantages`   float64 rounding
 =========================  ==========================================  =======================
 
 The gradients come from the numpy forward and backward passes of :mod:`pppo_lite.fast.nets`
 (the report's network has 10 sigmoid units per layer, so torch's per-call overhead is most of an
-autograd step), the optimizers are torch's either way. GAE over a batch of whole episodes is one
+autograd step), the optimizers are torch's either way. The KL projection's Fisher-vector products
+are a forward-mode pass (J v) and a backward pass (J^T u) in numpy instead of a double
+backpropagation through torch. GAE over a batch of whole episodes is one
 matrix product instead of a Python loop over time. Only for finite actions, no entropy bonus and
 sigmoid/tanh layers (:func:`supports`); PPPO takes the reference otherwise.
 """
@@ -33,8 +36,8 @@ from pppo_lite import core
 from pppo_lite.fast.nets import (numpy_backprop_supported, numpy_backward, numpy_forward,
                                  numpy_forward_cached)
 
-__all__ = ["supports", "policy_at", "cost_grad", "ppo_clip_steps", "step_kl", "fit_critics",
-           "episode_gae", "clip_surrogate_grad"]
+__all__ = ["supports", "policy_at", "cost_grad", "ppo_clip_steps", "step_kl", "kl_direction",
+           "fisher_product", "fit_critics", "episode_gae", "clip_surrogate_grad"]
 
 
 def supports(agent, cfg) -> bool:
@@ -155,6 +158,63 @@ def step_kl(agent, data, dist_k: torch.Tensor) -> float:
     logp_all_k = dist_k.numpy()
     logp_all = _log_softmax(numpy_forward(agent.policy.logits_net, data.obs.numpy()))[0]
     return float((np.exp(logp_all_k) * (logp_all_k - logp_all)).sum(1).mean())
+
+
+def fisher_product(fwd: tuple, damping: float):
+    """Return v -> (H + damping I) v in numpy, H = (1/B) sum_s J_s^T (diag p_s - p_s p_s^T) J_s
+    the Fisher matrix of the softmax policy at the theta of the forward pass ``fwd``
+    (:func:`_forward`), J_s = d logits(s) / d theta.
+
+    J v is the forward-mode pass (the tangent of every layer: for y = x W^T + b it is
+    x dW^T + db + dx W^T, for y = act(x) it is dx act'(x)); (diag p - p p^T) is the Hessian of
+    the KL with respect to the logits; J^T u is :func:`numpy_backward`. At theta_k this is the
+    Hessian of the mean KL(pi_k || pi_theta) that :func:`pppo_lite.core.fisher_vector_product`
+    takes by double backpropagation (the KL's gradient in the logits, p - p_k, vanishes there).
+    """
+    _, _, _, _, probs, _, cache = fwd
+    steps = [(a, b) if isinstance(a, np.ndarray) else (None, a(b)) for a, b in cache]
+    scale = np.float32(1.0 / max(len(probs), 1))
+    n_params = sum(w.size + w.shape[0] for w, _ in steps if w is not None)
+
+    def fvp(v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=np.float32)
+        if v.shape != (n_params,):
+            raise ValueError(f"fisher_product: v has shape {v.shape}, the policy {n_params} "
+                             "parameters")
+        dx, offset = None, 0
+        for w, x in steps:
+            if w is None:                          # activation: x holds act'(its input)
+                dx = dx * x
+                continue
+            n_out, n_in = w.shape
+            dw = v[offset:offset + n_out * n_in].reshape(n_out, n_in)
+            db = v[offset + n_out * n_in:offset + n_out * (n_in + 1)]
+            offset += n_out * (n_in + 1)
+            dy = x @ dw.T
+            dy += db
+            if dx is not None:
+                dy += dx @ w.T
+            dx = dy
+        u = probs * (dx - (probs * dx).sum(1, keepdims=True))
+        u *= scale
+        hv = np.concatenate([g.ravel() for g in numpy_backward(cache, u)])
+        return hv + np.float32(damping) * v
+
+    return fvp
+
+
+def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k, damping: float = 0.1,
+                 iters: int = 10, subsample: float = 1.0) -> torch.Tensor:
+    """H^{-1} g_C by the reference's conjugate gradient with :func:`fisher_product`, at theta_k
+    (where pppo_update asks for it, before the PPO steps: checked, since H is the Fisher matrix
+    only there); any other call, or a subsampled H, goes to the reference."""
+    fwd = _forward(agent, data)
+    if subsample != 1.0 or not np.array_equal(fwd[5], dist_k.numpy()):
+        from pppo_lite.pppo_extensions import kl_direction as reference
+        return reference(agent, data, cost_grad, dist_k, damping, iters, subsample)
+    fvp = fisher_product(fwd, damping)
+    return core.conjugate_gradient(lambda v: torch.from_numpy(fvp(v.numpy())),
+                                   cost_grad.detach(), iters)
 
 
 def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
