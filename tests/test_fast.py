@@ -115,3 +115,18 @@ def test_sampling_of_three_or_more_actions_is_the_reference():
     p = np.exp(many[0]) / np.exp(many[0]).sum()
     np.testing.assert_allclose(np.bincount(a, minlength=3) / len(a), p, atol=0.01)
     np.testing.assert_allclose(lp, np.log(p)[a], rtol=1e-12)
+
+
+def test_gradient_pass_sigmoid_matches_expit_without_overflow_warnings():
+    # the gradient passes' logistic function against scipy's expit, at the extremes too
+    import warnings
+    from scipy.special import expit
+    from pppo_lite.fast.nets import ACTIVATION_GRADS
+    sigmoid = ACTIVATION_GRADS[torch.nn.Sigmoid][0]
+    x = np.concatenate([np.linspace(-200, 200, 4001), [-1e30, 1e30, 0.0]]).astype(np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        y = sigmoid(x.copy())
+    assert y.dtype == np.float32
+    np.testing.assert_allclose(y, expit(x), rtol=1e-6, atol=1e-37)
+    assert y[-3] == 0.0 and y[-2] == 1.0 and y[-1] == 0.5

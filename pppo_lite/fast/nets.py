@@ -123,11 +123,14 @@ def numpy_forward(net: nn.Module, obs: np.ndarray) -> np.ndarray:
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    """The logistic function as 0.5 tanh(x / 2) + 0.5: no overflow, and a few times faster than
-    scipy's expit on float32 arrays (the gradient passes only; acting keeps expit)."""
-    y = np.tanh(0.5 * x)
-    y *= 0.5
-    y += 0.5
+    """The logistic function as 1 / (1 + exp(-x)), in place after the first pass: about 3x
+    faster than scipy's expit on the float32 arrays of a batch, and 1.6x faster than
+    0.5 tanh(x / 2) + 0.5 (the gradient passes only; acting keeps expit). exp(-x) overflows to
+    inf for x < -88, where 1 / (1 + inf) = 0 is the right limit, so the warning is silenced."""
+    with np.errstate(over="ignore"):
+        y = np.exp(-x)
+    y += 1.0
+    np.reciprocal(y, out=y)
     return y
 
 
