@@ -98,6 +98,7 @@ import json
 import math
 import os
 import secrets
+import threading
 import time
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -117,7 +118,8 @@ __all__ = [
     "episode_metrics", "check_seed", "check_env_id", "check_int",
     "check_nonnegative", "check_choice", "check_cost_limit", "check_fields", "check_sizes",
     "iterate", "stop_requested",
-    "Batch", "collect_episodes", "StepCollector",
+    "Batch", "collect_episodes", "EpisodeSteps", "episode_batch", "PolicyActor",
+    "StepCollector",
     "discounted_cumsum", "reward_to_go", "gae", "explained_variance", "minibatches", "ValueCritics",
     "History", "budget", "progress_bar", "BUDGET_ENV", "FIGURES_ENV", "PROGRESS_ENV",
     "figures_dir", "repo_root",
@@ -538,6 +540,12 @@ def _stack(rows: list[dict], stats: dict) -> Batch:
     return Batch(**arrays, **stats)
 
 
+_ROLLOUT = threading.local()
+"""``_ROLLOUT.hook``, where set, takes over :func:`collect_episodes` in this thread: the batched
+runner of :mod:`pppo_lite.fast.seeds` steps several seeds' episodes in one vector env and hands
+each seed what this function would have returned."""
+
+
 def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
                      max_steps: int = 100_000) -> Batch:
     """Run one whole episode in each of the vector env's sub-envs; return the Batch.
@@ -548,18 +556,17 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     sub-env has ended its first episode (terminated or truncated). ``act_fn(obs) -> (act, logp)``
     maps a batch of observations to actions and their behaviour log-probabilities.
     """
+    hook = getattr(_ROLLOUT, "hook", None)
+    if hook is not None:
+        return hook(env, act_fn, rng, max_steps)
     n = env.num_envs
-    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
-    horizon = cmdp.constraint_attr(env, "task_horizon")
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
     running = np.ones(n, dtype=bool)
-    obs_l, act_l, logp_l, rew_l, cost_l, next_l, term_l, trunc_l, valid_l = ([] for _ in range(9))
+    steps = EpisodeSteps()
     for _ in range(max_steps):
         act, logp = act_fn(obs)
         next_obs, rew, term, trunc, info = env.step(act)
-        obs_l.append(obs); act_l.append(act); logp_l.append(logp); rew_l.append(rew)
-        cost_l.append(_step_costs(info)); next_l.append(next_obs); term_l.append(term)
-        trunc_l.append(trunc); valid_l.append(running)
+        steps.add(obs, act, logp, rew, _step_costs(info), next_obs, term, trunc, running)
         running = running & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
         obs = next_obs
         if not np.count_nonzero(running):      # (a third of the time of .any() here)
@@ -567,17 +574,39 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     else:
         raise RuntimeError(f"collect_episodes: episodes still running after {max_steps} steps; "
                            "does the env have a time limit?")
-    valid = np.stack(valid_l)
-    rew = np.asarray(np.stack(rew_l), dtype=np.float64)
-    cost = np.asarray(np.stack(cost_l), dtype=np.float64)
-    truncated = np.asarray(np.stack(trunc_l), dtype=bool) & valid
+    return steps.batch(env)
+
+
+class EpisodeSteps:
+    """The per-step arrays of :func:`collect_episodes`, turned into its Batch by :meth:`batch`."""
+
+    def __init__(self):
+        self.rows: tuple[list, ...] = tuple([] for _ in range(9))
+
+    def add(self, obs, act, logp, rew, cost, next_obs, term, trunc, valid) -> None:
+        """Record one step; ``valid`` says which sub-envs were still in their first episode."""
+        for row, x in zip(self.rows, (obs, act, logp, rew, cost, next_obs, term, trunc, valid)):
+            row.append(x)
+
+    def batch(self, env) -> Batch:
+        """Return the Batch of the recorded steps; ``env`` gives gamma and the task's horizon."""
+        return episode_batch(env, *(np.stack([np.asarray(x) for x in row]) for row in self.rows))
+
+
+def episode_batch(env, obs, act, logp, rew, cost, next_obs, term, trunc, valid) -> Batch:
+    """Return the Batch of :func:`collect_episodes` from its steps, each array (T, N, ...) with
+    every sub-env's episode starting at row 0; ``env`` gives gamma and the task's horizon."""
+    gamma = float(cmdp.constraint_attr(env, "gamma", 1.0))
+    horizon = cmdp.constraint_attr(env, "task_horizon")
+    n = valid.shape[1]
+    rew = np.asarray(rew, dtype=np.float64)
+    cost = np.asarray(cost, dtype=np.float64)
+    truncated = np.asarray(trunc, dtype=bool) & valid
     horizon_end = np.zeros_like(truncated)
     if horizon is not None and len(truncated) >= horizon:   # every episode began at row 0
         horizon_end[horizon - 1] = truncated[horizon - 1]
-    batch = Batch(obs=np.stack(obs_l), act=np.stack([np.asarray(a) for a in act_l]),
-                  logp=np.asarray(np.stack(logp_l), dtype=np.float64), rew=rew, cost=cost,
-                  next_obs=np.stack(next_l),
-                  terminated=np.asarray(np.stack(term_l), dtype=bool) & valid,
+    batch = Batch(obs=obs, act=act, logp=np.asarray(logp, dtype=np.float64), rew=rew, cost=cost,
+                  next_obs=next_obs, terminated=np.asarray(term, dtype=bool) & valid,
                   truncated=truncated, valid=valid, horizon_end=horizon_end)
     # Every sub-env ran exactly one episode from t = 0: its statistics are column sums. The
     # episodes are listed in the order they finished (then by sub-env), as StepCollector does.
@@ -590,6 +619,19 @@ def collect_episodes(env, act_fn: ActFn, rng: np.random.Generator,
     batch.ep_disc_cost = (disc * cost_v).sum(0)[order]
     batch.ep_length = length[order].astype(int)
     return batch
+
+
+class PolicyActor:
+    """The ``act_fn`` of a policy acting with a run's generator: ``obs -> policy.act(obs, rng)``
+    (a class rather than a lambda, so that a batched runner can see whose policy it is)."""
+
+    __slots__ = ("policy", "rng")
+
+    def __init__(self, policy: nn.Module, rng: np.random.Generator):
+        self.policy, self.rng = policy, rng
+
+    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.policy.act(obs, self.rng)
 
 
 class StepCollector:

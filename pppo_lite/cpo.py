@@ -398,7 +398,7 @@ def train(cfg: CPOConfig, env=None, *, progress: bool = False, callback=None) ->
     hist.agent = {"policy": policy, "critics": critics}
     clock, env_steps, episodes = core.Stopwatch(), 0, 0
     for it in core.iterate(cfg.iterations, progress, "CPO"):
-        batch = core.collect_episodes(env, lambda o: policy.act(o, rng), rng)       # step 1
+        batch = core.collect_episodes(env, core.PolicyActor(policy, rng), rng)       # step 1
         valid = batch.valid
         vals = core.critic_values(critics, np.stack([batch.obs, batch.next_obs]))  # (2, 2, T, N)
         gaes = gae(batch, vals, gamma, cfg.gae_lambda, cfg.cost_gae_lambda)          # step 2

@@ -89,6 +89,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from pppo_lite import cmdp, core
+from pppo_lite.fast import seeds as fast_seeds
 
 try:
     import fcntl
@@ -627,8 +628,8 @@ def _set_aside(path: Path, why: str, reason: str) -> Path:
     return dest
 
 
-def _ray_execute(spec: RunSpec, criteria: Criteria) -> dict:
-    return run_spec(spec, criteria)
+def _ray_execute(task: list[RunSpec], criteria: Criteria) -> list:
+    return run_task(task, criteria)
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -881,35 +882,75 @@ def _run_locked(specs, out_dir: Path, backend, workers, progress, criteria, ray_
     return [results[s.run_id] for s in specs]
 
 
+def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
+    """Split ``todo`` into the tasks a parallel backend runs: the seeds of one configuration of
+    an agent that :func:`pppo_lite.fast.seeds.batchable` says gains from it go together (at most
+    :data:`~pppo_lite.fast.seeds.MAX_GROUP`, and small enough that ``workers`` workers all get
+    work), every other run alone. Tasks keep the order of their first run."""
+    size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / max(workers, 1))))
+    tasks: list[list[RunSpec]] = []
+    open_task: dict[str, list[RunSpec]] = {}
+    for spec in todo:
+        if size == 1 or not fast_seeds.batchable(spec):
+            tasks.append([spec])
+            continue
+        task = open_task.get(spec.group_id)
+        if task is None or len(task) >= size:
+            task = open_task[spec.group_id] = []
+            tasks.append(task)
+        task.append(spec)
+    return tasks
+
+
+def run_task(specs: Sequence[RunSpec], criteria: Criteria) -> list:
+    """Run one task of :func:`batch_groups` in this process: each run's record or exception."""
+    if len(specs) == 1:
+        try:
+            return [run_spec(specs[0], criteria)]
+        except Exception as e:  # noqa: BLE001 - reported per run by the caller
+            return [e]
+    return fast_seeds.run_group(specs, criteria)
+
+
+def _task_outcomes(task, outcomes, finish, failures) -> None:
+    for spec, out in zip(task, outcomes):
+        if isinstance(out, BaseException):
+            failures.append((spec, f"{type(out).__name__}: {out}"))
+        else:
+            finish(spec, out)
+
+
 def _run_processes(todo, criteria, workers, finish, failures) -> None:
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
+    tasks = batch_groups(todo, workers)
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
                                initializer=_worker_init, initargs=(os.getpid(),))
     futures = {}
     collected = set()
     try:
-        futures = {pool.submit(run_spec, spec, criteria): spec for spec in todo}
+        futures = {pool.submit(run_task, task, criteria): task for task in tasks}
         for fut in as_completed(futures):
             collected.add(fut)
-            spec = futures[fut]
+            task = futures[fut]
             try:
-                record = fut.result()
+                outcomes = fut.result()
             except BrokenProcessPool:
-                failures.append((spec, "its worker process died (killed or crashed)"))
+                failures.extend((spec, "its worker process died (killed or crashed)")
+                                for spec in task)
                 continue
             except Exception as e:  # noqa: BLE001
-                failures.append((spec, f"{type(e).__name__}: {e}"))
+                failures.extend((spec, f"{type(e).__name__}: {e}") for spec in task)
                 continue
-            finish(spec, record)
+            _task_outcomes(task, outcomes, finish, failures)
     except BaseException:
         # Ctrl-C, SIGTERM or a failed save: keep what has finished, stop the rest now
         for fut in futures:
             fut.cancel()
         try:
-            for fut, spec in futures.items():
+            for fut, task in futures.items():
                 if fut not in collected and fut.done() and not fut.cancelled() \
                         and fut.exception() is None:
-                    finish(spec, fut.result())
+                    _task_outcomes(task, fut.result(), finish, [])
         finally:
             _stop_workers(pool)
         raise
@@ -931,18 +972,19 @@ def _run_ray(todo, criteria, workers, address, finish) -> list[tuple[RunSpec, st
     failures = []
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_execute)
-        refs = {remote.remote(spec, criteria): spec for spec in todo}
+        refs = {remote.remote(task, criteria): task for task in batch_groups(todo, workers)}
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
             for ref in ready:
-                spec = refs[ref]
+                task = refs[ref]
                 try:
-                    record = ray.get(ref)
+                    outcomes = ray.get(ref)
                 except Exception as e:  # noqa: BLE001 - a RayTaskError wraps the run's error
-                    failures.append((spec, f"{type(e).__name__}: {str(e).splitlines()[0]}"))
+                    failures.extend((spec, f"{type(e).__name__}: {str(e).splitlines()[0]}")
+                                    for spec in task)
                     continue
-                finish(spec, record)
+                _task_outcomes(task, outcomes, finish, failures)
     finally:
         if started:
             ray.shutdown()

@@ -195,9 +195,7 @@ def train(cfg: LagrangianConfig, env=None, *, progress: bool = False, callback=N
     opt_v = torch.optim.Adam([*v_rew.parameters(), *v_cost.parameters()], lr=cfg.value_lr)
     lagrange_mult = float(cfg.lagrange_mult_init)
 
-    def act_fn(obs):
-        return policy.act(obs, rng)
-
+    act_fn = core.PolicyActor(policy, rng)
     hist = core.History(meta={"algo": "lagrangian", "config": dataclasses.asdict(cfg),
                               "env_id": cfg.env_id})
     watch = core.Stopwatch()

@@ -416,7 +416,7 @@ def train(cfg: PPPOConfig, env=None, *, progress: bool = False, callback=None) -
     for it in core.iterate(cfg.iterations, progress, "PPPO"):
         if cfg.anneal_lr:
             policy_opt.param_groups[0]["lr"] = cfg.policy_lr * (1.0 - it / cfg.iterations)
-        batch = core.collect_episodes(env, lambda o: agent.policy.act(o, rng), rng)  # step 1
+        batch = core.collect_episodes(env, core.PolicyActor(agent.policy, rng), rng)  # step 1
         data = prepare_batch(agent, batch, gamma, cfg)                               # step 2
         cost_vars, pooled_se = pooled_cost_se(cost_vars, data, cfg.cost_se_window)   # extension
         info = pppo_update(agent, policy_opt, value_opt, data, cost_limit, cfg, it, pooled_se)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import weakref
 
 import numpy as np
@@ -57,7 +58,7 @@ def _log_softmax(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return z - np.log(total), ez / total
 
 
-_MEMO: dict = {}
+_MEMO = threading.local()     # per thread: fast.seeds trains several agents side by side
 _PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
@@ -75,16 +76,18 @@ def _forward(agent, data) -> tuple:
     theta. One pass at theta_k serves g_C, pi_k and the first PPO step: it is remembered for this
     agent, batch and theta (compared by value: a fused Adam step does not bump ``_version``)."""
     params = _policy_params(agent)
-    if _MEMO.get("agent") is agent and _MEMO.get("data") is data \
-            and all(torch.equal(a, p) for a, p in zip(_MEMO["theta"], params)):
-        return _MEMO["value"]
+    memo = getattr(_MEMO, "entry", None)
+    if memo is not None and memo["agent"] is agent and memo["data"] is data \
+            and all(torch.equal(a, p) for a, p in zip(memo["theta"], params)):
+        return memo["value"]
     obs = data.obs.numpy()
     act = data.act.numpy().astype(np.int64)
     rows = np.arange(len(act))
     logits, cache = numpy_forward_cached(agent.policy.logits_net, obs)
     logp_all, probs = _log_softmax(logits)
     value = (obs, rows, act, logp_all[rows, act], probs, logp_all, cache)
-    _MEMO.update(agent=agent, data=data, theta=[p.detach().clone() for p in params], value=value)
+    _MEMO.entry = dict(agent=agent, data=data, theta=[p.detach().clone() for p in params],
+                       value=value)
     return value
 
 

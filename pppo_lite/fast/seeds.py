@@ -1,0 +1,340 @@
+"""Seeds batched: the runs of one configuration trained side by side, their episodes stepped in
+one vector env.
+
+Why: an episode-batch agent (PPPO, CPO, PPO-Lagrangian, the random agent) spends much of a run
+in :func:`pppo_lite.core.collect_episodes`, and there the cost of a step is the fixed cost of a
+few dozen numpy calls (the env's physics, the cost decorator, the policy's forward pass), nearly
+the same for 5 sub-envs as for 300. Five seeds stepped as one vector env pay it once.
+
+How: :func:`run_group` runs each spec's ``train`` unchanged, each in its own thread, with
+:data:`pppo_lite.core._ROLLOUT` pointing that thread's ``collect_episodes`` at one shared
+:class:`Rendezvous`. When every run still training has asked for its batch, the last one to ask
+collects them all: it resets each run's own env with the seed drawn from the run's own
+generator (as ``collect_episodes`` does), copies the start states into one stacked env of all
+their sub-envs, and at each step calls every unfinished run's ``act_fn`` on its slice of the
+observations and steps the stacked env once. Each run gets the Batch ``collect_episodes`` would
+have given it: the same valid transitions, bit for bit (``tests/test_fast_seeds.py`` holds the
+trained Histories equal to serial runs). Only the entries after a sub-env's episode ended
+(``valid`` False, read by no loss) can differ, since the stacked env autoresets those sub-envs
+from its own generator. The updates take turns under the GIL: no time is gained there, and none
+lost.
+
+Stacked here: Gymnasium's CartPole physics (:class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`, the
+report's tasks) under the cost decorator. Requests for any other env are collected one by one
+by the reference.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+
+from pppo_lite import cmdp, core
+from pppo_lite.fast import nets
+
+__all__ = ["BATCHED_ALGOS", "MAX_GROUP", "Rendezvous", "run_group", "stack_key", "batchable"]
+
+BATCHED_ALGOS = frozenset({"pppo", "cpo", "lagrangian"})
+"""The agents whose ``train`` collects whole-episode batches with ``core.collect_episodes`` and
+acts with a :class:`pppo_lite.core.PolicyActor`. (The random agent's draw costs next to nothing,
+and one stacked CartPole step costs about what its five small ones do: batched it is slower.)"""
+
+MAX_GROUP = 5
+"""At most this many runs per group: the report's 5 seeds of a configuration."""
+
+_PHYSICS = ("gravity", "masscart", "masspole", "total_mass", "length", "polemass_length",
+            "force_mag", "tau", "kinematics_integrator", "theta_threshold_radians",
+            "x_threshold", "max_episode_steps", "_sutton_barto_reward", "low", "high")
+"""What a LeanCartPoleVectorEnv's step depends on besides its state."""
+
+
+def stack_key(env):
+    """A key equal for envs whose steps can be taken as one stacked env, or None if ``env`` is
+    not one this module can stack."""
+    if type(env) is not cmdp.ConstrainedVectorEnv or type(env.env) is not cmdp.LeanCartPoleVectorEnv:
+        return None
+    inner = env.env
+    return ("cartpole", env.num_envs, env.cost_fn, env.cost_limit, env.gamma, env.task_horizon,
+            tuple(getattr(inner, name) for name in _PHYSICS))
+
+
+class _StackedCartPole:
+    """One ConstrainedVectorEnv over k x n CartPole sub-envs, started from k small envs' states."""
+
+    def __init__(self, template, k: int):
+        inner = template.env
+        big = cmdp.LeanCartPoleVectorEnv(num_envs=k * template.num_envs,
+                                         max_episode_steps=inner.max_episode_steps,
+                                         sutton_barto_reward=inner._sutton_barto_reward)
+        for name in _PHYSICS:
+            setattr(big, name, getattr(inner, name))
+        big.reset(seed=0)     # its generator only redraws sub-envs whose episode has ended
+        self.env = cmdp.ConstrainedVectorEnv(big, template.cost_fn, template.cost_limit,
+                                             template.gamma, template.task_horizon)
+
+    def start(self, envs: Sequence, obs: Sequence[np.ndarray]) -> None:
+        """Continue from the small envs just reset: their states side by side."""
+        big = self.env.env
+        big.state = np.concatenate([e.env.state for e in envs], axis=1)
+        big.steps = np.concatenate([e.env.steps for e in envs])
+        big.prev_done = np.concatenate([e.env.prev_done for e in envs])
+        big.steps_beyond_terminated = None
+        self.env._obs = np.concatenate(obs)
+        self.env._autoreset = np.zeros(self.env.num_envs, dtype=bool)
+        self.env._steps = 0
+
+    def step(self, actions):
+        return self.env.step(actions)
+
+
+def _stacked_policy(actors: Sequence):
+    """Return ``act(obs (k, n, obs_dim), live) -> [(act, logp) or None per run]`` taking every
+    run's :class:`pppo_lite.core.PolicyActor` step in one numpy pass, or None where the actors
+    are not all two-action softmax policies of one numpy-evaluable shape.
+
+    The logits are the layers of :func:`pppo_lite.fast.numpy_forward` with the k runs' weights
+    stacked on a leading axis (a stacked matrix product is the same product per run: numpy hands
+    each slice to the same BLAS call), and the draw is :func:`pppo_lite.fast.sample_categorical`'s
+    arithmetic on all rows, each run's uniforms drawn from its own generator, only for the runs
+    still collecting (as each would draw alone)."""
+    if not all(type(a) is core.PolicyActor and type(a.policy) is core.CategoricalPolicy
+               for a in actors):
+        return None
+    plans = [nets._cached_plan(a.policy.logits_net)[0] for a in actors]
+    if any(p is None or len(p) != len(plans[0]) for p in plans):
+        return None
+    layers = []
+    for steps in zip(*plans):
+        if isinstance(steps[0], list):
+            if not all(isinstance(st, list) for st in steps):
+                return None
+            ws = [nets._view(st, 0) for st in steps]
+            bs = [None if st[3] is None else nets._view(st, 3) for st in steps]
+            if any(w.shape != ws[0].shape for w in ws) or any((b is None) != (bs[0] is None)
+                                                               for b in bs):
+                return None
+            layers.append((np.stack(ws).transpose(0, 2, 1),
+                           None if bs[0] is None else np.stack(bs)[:, None, :]))
+        elif all(st is steps[0] for st in steps):
+            layers.append(steps[0])
+        else:
+            return None
+    if layers[-1][0].shape[2] != 2:
+        return None
+    rngs = [a.rng for a in actors]
+
+    def act(obs: np.ndarray, live: Sequence[int]) -> list:
+        x = np.asarray(obs, dtype=np.float32)
+        for layer in layers:
+            if isinstance(layer, tuple):
+                x = np.matmul(x, layer[0])
+                if layer[1] is not None:
+                    x += layer[1]
+            else:
+                x = layer(x)
+        logits = x.astype(np.float64)
+        l0, l1 = logits[..., 0], logits[..., 1]
+        m = np.maximum(l0, l1)
+        z0, z1 = l0 - m, l1 - m
+        e0 = np.exp(z0)
+        total = e0 + np.exp(z1)
+        u = np.full(total.shape, 0.5)
+        for i in live:
+            u[i] = rngs[i].random(total.shape[1])
+        u *= total
+        a = (e0 < u).astype(np.int64)
+        logp = np.where(a == 1, z1, z0) - np.log(total)
+        out = [None] * len(rngs)
+        for i in live:
+            out[i] = (a[i], logp[i])
+        return out
+
+    return act
+
+
+def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
+    """The Batches of ``asks`` ((env, act_fn, rng, max_steps) each) from one stacked env, in
+    order; an exception in place of a Batch where that run's episodes did not end."""
+    n = asks[0][0].num_envs
+    k = len(asks)
+    obs = []
+    for env, _, rng, _ in asks:                 # as collect_episodes: the run's own seed
+        o, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
+        obs.append(o)
+    stack.start([a[0] for a in asks], obs)
+    stacked_act = _stacked_policy([a[1] for a in asks])
+    big_obs = np.concatenate(obs)
+    running = np.ones(k * n, dtype=bool)
+    rows = core.EpisodeSteps()
+    length = [0] * k                            # the steps each run's batch has
+    out: list = [None] * k
+    live = list(range(k))
+    pad_act = pad_logp = None
+    for t in range(max(a[3] for a in asks)):
+        if stacked_act is not None:
+            acted = stacked_act(big_obs.reshape(k, n, -1), live)
+        else:
+            acted = [None] * k
+            for i in live:
+                acted[i] = asks[i][1](big_obs[i * n:(i + 1) * n])
+        if pad_act is None:                     # stand-ins for runs whose episodes all ended
+            pad_act = np.zeros_like(np.asarray(acted[live[0]][0]))
+            pad_logp = np.zeros(n)
+        act = np.concatenate([np.asarray(acted[i][0]) if acted[i] is not None else pad_act
+                              for i in range(k)])
+        logp = np.concatenate([np.asarray(acted[i][1], dtype=np.float64)
+                               if acted[i] is not None else pad_logp for i in range(k)])
+        next_obs, rew, term, trunc, info = stack.step(act)
+        rows.add(big_obs, act, logp, rew, core._step_costs(info), next_obs, term, trunc, running)
+        running = running & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+        big_obs = next_obs
+        for i in list(live):
+            if not np.count_nonzero(running[i * n:(i + 1) * n]):
+                length[i] = t + 1
+                live.remove(i)
+            elif t + 1 >= asks[i][3]:
+                out[i] = RuntimeError(f"collect_episodes: episodes still running after "
+                                      f"{asks[i][3]} steps; does the env have a time limit?")
+                live.remove(i)
+        if not live:
+            break
+    arrays = [np.stack([np.asarray(x) for x in row]) for row in rows.rows]
+    for i in range(k):
+        if out[i] is None:
+            cols = slice(i * n, (i + 1) * n)
+            out[i] = core.episode_batch(asks[i][0], *(np.ascontiguousarray(a[:length[i], cols])
+                                                      for a in arrays))
+    return out
+
+
+class Rendezvous:
+    """Where the threads of :func:`run_group` hand in their ``collect_episodes`` calls.
+
+    A run's thread holds the baton (:meth:`enter`) whenever it computes, and gives it up only
+    while it waits for its batch, so the runs' updates take turns instead of contending for the
+    GIL (many short torch calls from several threads at once run several times slower)."""
+
+    def __init__(self, n_runs: int):
+        self.baton = threading.Lock()
+        self._cond = threading.Condition()
+        self._live = n_runs
+        self._asks: dict[int, tuple] = {}
+        self._answers: dict[int, object] = {}
+        self._stacks: dict = {}
+
+    def collect(self, env, act_fn, rng, max_steps: int = 100_000) -> core.Batch:
+        """``core.collect_episodes(env, act_fn, rng, max_steps)``, taken with the other runs'."""
+        me = threading.get_ident()
+        self.baton.release()
+        try:
+            with self._cond:
+                self._asks[me] = (env, act_fn, rng, max_steps)
+                self._maybe_collect()
+                while me not in self._answers:
+                    self._cond.wait()
+                answer = self._answers.pop(me)
+        finally:
+            self.baton.acquire()
+        if isinstance(answer, BaseException):
+            raise answer
+        return answer
+
+    def enter(self) -> None:
+        """A run's thread starts: it computes only while it holds the baton."""
+        self.baton.acquire()
+
+    def leave(self) -> None:
+        """A run has ended (finished or failed): it gives up the baton, and the others no
+        longer wait for it."""
+        self.baton.release()
+        with self._cond:
+            self._live -= 1
+            self._maybe_collect()
+
+    def _maybe_collect(self) -> None:
+        if not self._asks or len(self._asks) < self._live:
+            return
+        asks, self._asks = self._asks, {}
+        groups: dict = {}
+        for tid, ask in asks.items():
+            groups.setdefault(stack_key(ask[0]), []).append(tid)
+        hook, core._ROLLOUT.hook = getattr(core._ROLLOUT, "hook", None), None
+        try:
+            for key, tids in groups.items():
+                if key is None or len(tids) == 1:
+                    for tid in tids:
+                        self._answers[tid] = _reference(*asks[tid])
+                    continue
+                try:
+                    stack = self._stacks.get((key, len(tids)))
+                    if stack is None:
+                        stack = self._stacks[(key, len(tids))] = _StackedCartPole(
+                            asks[tids[0]][0], len(tids))
+                    batches = _collect_stacked(stack, [asks[t] for t in tids])
+                except Exception as e:  # noqa: BLE001 - every run of the stack gets the error
+                    batches = [e] * len(tids)
+                self._answers.update(zip(tids, batches))
+        finally:
+            core._ROLLOUT.hook = hook
+            self._cond.notify_all()
+
+
+def _reference(env, act_fn, rng, max_steps):
+    try:
+        return core.collect_episodes(env, act_fn, rng, max_steps)
+    except Exception as e:  # noqa: BLE001 - raised in the thread that asked
+        return e
+
+
+def run_group(specs: Sequence, criteria) -> list:
+    """Train ``specs`` side by side (:mod:`this module <pppo_lite.fast.seeds>`); return, in order,
+    each run's record (:func:`pppo_lite.experiment.run_spec`) or the exception it raised. A
+    record's ``train_seconds`` is the group's wall time over the number of runs."""
+    from pppo_lite import experiment
+    rendezvous = Rendezvous(len(specs))
+    out: list = [None] * len(specs)
+
+    def work(i: int) -> None:
+        rendezvous.enter()
+        core._ROLLOUT.hook = rendezvous.collect
+        try:
+            out[i] = experiment.run_spec(specs[i], criteria)
+        except Exception as e:  # noqa: BLE001 - reported per run by the caller
+            out[i] = e
+        finally:
+            core._ROLLOUT.hook = None
+            rendezvous.leave()
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=work, args=(i,), daemon=True,
+                                name=f"pppo_lite-{s.algo}-seed-{s.seed}")
+               for i, s in enumerate(specs)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    share = (time.perf_counter() - t0) / max(len(specs), 1)
+    for record in out:
+        if isinstance(record, dict):
+            record["train_seconds"] = share
+            record["batched_with"] = len(specs)
+    return out
+
+
+_STACKABLE_IDS: dict[str, bool] = {}
+
+
+def batchable(spec) -> bool:
+    """Whether ``spec`` gains from :func:`run_group`: an episode-batch agent on an env this
+    module stacks (decided once per env id, from a one-sub-env copy)."""
+    if spec.algo not in BATCHED_ALGOS:
+        return False
+    env_id = spec.config.get("env_id")
+    if env_id not in _STACKABLE_IDS:
+        try:
+            _STACKABLE_IDS[env_id] = stack_key(cmdp.make_vec(env_id, 1)) is not None
+        except Exception:  # noqa: BLE001 - not a registered CMDP: not stacked
+            _STACKABLE_IDS[env_id] = False
+    return _STACKABLE_IDS[env_id]

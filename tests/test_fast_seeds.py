@@ -1,0 +1,112 @@
+"""Seeds batched (pppo_lite.fast.seeds): runs trained side by side, their episodes stepped in one
+vector env, against the same runs trained one at a time."""
+import numpy as np
+import pytest
+
+import pppo_lite
+from pppo_lite import core
+from pppo_lite import experiment as ex
+from pppo_lite.fast import seeds as fast_seeds
+
+CRITERIA = ex.Criteria()
+
+
+def histories(records):
+    assert all(isinstance(r, dict) for r in records), records
+    return [core.History.from_dict(r["history"]) for r in records]
+
+
+@pytest.mark.parametrize("algo,fields", [
+    ("pppo", dict(iterations=12)),                                   # the report's preset
+    ("pppo", dict(iterations=4, episodes_per_batch=60, projection="kl")),
+    ("cpo", dict(iterations=10)),
+    ("lagrangian", dict(iterations=10)),
+])
+def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields):
+    # The whole History (every logged diagnostic, every iteration) bit for bit; only the wall
+    # times differ. Every run's episodes went through one stacked env and one stacked forward.
+    specs = ex.plan(algo, [0, 1, 2], **fields)
+    assert all(fast_seeds.batchable(s) for s in specs)
+    alone = histories([ex.run_spec(s, CRITERIA) for s in specs])
+    calls = []
+    stacked = fast_seeds._collect_stacked
+
+    def counting(stack, asks):
+        calls.append(len(asks))
+        return stacked(stack, asks)
+
+    fast_seeds._collect_stacked = counting
+    try:
+        records = fast_seeds.run_group(specs, CRITERIA)
+    finally:
+        fast_seeds._collect_stacked = stacked
+    together = histories(records)
+    for a, b in zip(alone, together):
+        assert len(a) == fields["iterations"] and a.same_as(b)
+    assert calls == [3] * fields["iterations"]
+    assert all(r["batched_with"] == 3 for r in records)
+
+
+def test_runs_that_end_at_different_times_or_cannot_be_stacked_are_still_their_own():
+    # a shorter run leaves the group early; an env the module does not stack (Point-Circle)
+    # is collected by the reference; a run that fails fails alone
+    specs = (ex.plan("pppo", [0], iterations=9) + ex.plan("pppo", [1], iterations=4)
+             + ex.plan("cpo", [0], iterations=3, env_id="pppo_lite/PointCircle-v0",
+                       episodes_per_batch=2)
+             + ex.plan("cpo", [1], iterations=5))
+    alone = histories([ex.run_spec(s, CRITERIA) for s in specs])
+    together = histories(fast_seeds.run_group(specs, CRITERIA))
+    assert [len(h) for h in together] == [9, 4, 3, 5]
+    assert all(a.same_as(b) for a, b in zip(alone, together))
+    bad = ex.plan("pppo", [2], iterations=3)[0]
+    bad.config["episodes_per_batch"] = 0          # train refuses it before any step
+    out = fast_seeds.run_group(ex.plan("pppo", [0], iterations=3) + [bad], CRITERIA)
+    assert isinstance(out[0], dict) and isinstance(out[1], Exception)
+
+
+def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives():
+    # the valid transitions and episode statistics of each run, against the reference
+    envs = [pppo_lite.make_vec("CartPoleLeft-v0", 7) for _ in range(3)]
+    rngs_a = [core.make_generators(s)[0] for s in range(3)]
+    rngs_b = [core.make_generators(s)[0] for s in range(3)]
+    gens = [core.make_generators(s)[1] for s in range(3)]
+    policies = [core.make_policy(envs[0].single_observation_space, envs[0].single_action_space,
+                                 (10, 10), "sigmoid", "lecun_normal", g) for g in gens]
+    want = [core.collect_episodes(e, core.PolicyActor(p, r), r)
+            for e, p, r in zip(envs, policies, rngs_a)]
+    stack = fast_seeds._StackedCartPole(envs[0], 3)
+    got = fast_seeds._collect_stacked(stack, [(e, core.PolicyActor(p, r), r, 100_000)
+                                              for e, p, r in zip(envs, policies, rngs_b)])
+    assert len({len(w.valid) for w in want}) > 1            # the runs' batches differ in length
+    for w, g in zip(want, got):
+        assert g.valid.shape == w.valid.shape and np.array_equal(g.valid, w.valid)
+        for name in ("obs", "act", "logp", "rew", "cost", "next_obs", "terminated", "truncated",
+                     "horizon_end"):
+            assert np.array_equal(g.flat(name), w.flat(name)), name
+        for name in ("ep_return", "ep_cost", "ep_disc_return", "ep_disc_cost", "ep_length"):
+            assert np.array_equal(getattr(g, name), getattr(w, name)), name
+    assert [r.integers(1 << 30) for r in rngs_a] == [r.integers(1 << 30) for r in rngs_b]
+
+
+def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
+    five = ex.plan("pppo", range(5), iterations=3)
+    ten = five + ex.plan("pppo", range(5), iterations=3, projection="kl")
+    assert [len(t) for t in ex.batch_groups(ten, 2)] == [5, 5]
+    assert [len(t) for t in ex.batch_groups(five, 2)] == [3, 2]
+    assert [len(t) for t in ex.batch_groups(five, 8)] == [1] * 5
+    mixed = ex.plan("random", [0, 1], iterations=3) + ex.plan("cpo", [0, 1], iterations=3) \
+        + ex.plan("sdqn", [0])
+    tasks = ex.batch_groups(mixed, 1)
+    assert [[s.run_id for s in t] for t in tasks] == [[mixed[0].run_id], [mixed[1].run_id],
+                                                      [mixed[2].run_id, mixed[3].run_id],
+                                                      [mixed[4].run_id]]
+    assert not fast_seeds.batchable(ex.plan("cpo", [0], env_id="pppo_lite/PointCircle-v0")[0])
+
+
+def test_the_process_backend_runs_batched_groups_to_the_serial_results(tmp_path):
+    specs = ex.plan("pppo", [0, 1], iterations=5) + ex.plan("cpo", [0, 1], iterations=4)
+    assert [len(t) for t in ex.batch_groups(specs, 2)] == [2, 2]
+    batched = ex.run_all(specs, tmp_path / "process", backend="process", workers=2)
+    serial = ex.run_all(specs, tmp_path / "serial", backend="serial")
+    assert all(a.history.same_as(b.history) for a, b in zip(batched, serial))
+    assert len(list((tmp_path / "process").glob("*.json"))) == 4
