@@ -1,8 +1,8 @@
-"""Benchmark: how long the report's comparison takes on this machine (issue 7, goal 6).
+"""Benchmark: how long the report's comparison takes on this machine.
 
 Goals: the full Figure 3 experiment (CPO, PPPO and random x 5 seeds x 5000 iterations of 5
-episodes) in under 10 minutes on 2 cores, and the report's grid search (38 configurations x 5
-seeds x 1000 iterations) in under 30 minutes.
+episodes) in at most 3 minutes on 2 cores, and the report's grid search (38 configurations x 5
+seeds x 1000 iterations) in at most 10 minutes.
 
     python benchmarks/figure3_timing.py                      # both, at the full budgets
     python benchmarks/figure3_timing.py --iterations 300 --grid-iterations 100 --grid-seeds 1
@@ -43,6 +43,7 @@ def projections(results, full_iterations: int, workers: int) -> tuple[float, flo
         n = len(wall)
         k = max(1, n // 5)
         per_it = (wall[-1] - wall[n - k - 1]) / k if n > k else wall[-1] / n
+        per_it /= r.batched_with      # a batched run's clock is its group's
         per_step = r.train_seconds / max(1.0, r.history["env_steps"][-1])
         late += per_it * full_iterations
         cap += per_step * HORIZON_STEPS * full_iterations
@@ -92,7 +93,7 @@ def main(argv=None) -> None:
             results = ex.run_all(specs, out, workers=args.workers, progress=True, desc="figure 3")
             seconds = time.perf_counter() - t0
         report("Figure 3 (CPO, PPPO, random)", results, seconds, args.iterations, 5000,
-               args.workers, 600.0)
+               args.workers, 180.0)
         rows = ex.summarize(results)     # the metrics of the runs just timed, old and honest
         print(ex.format_table(rows, ["algo", "frac_within_limit", "max_safe_return", "max_return",
                                      "n_solved", "final_return", "final_cost", "solved_final",
@@ -109,7 +110,7 @@ def main(argv=None) -> None:
         print(f"\n(grid measured with {args.grid_seeds} seed(s); projections scale by {factor:g} "
               "to 5 seeds)")
         report("grid search (38 configurations)", results, seconds, args.grid_iterations, full,
-               args.workers, 1800.0, scale=factor)
+               args.workers, 600.0, scale=factor)
 
 
 if __name__ == "__main__":

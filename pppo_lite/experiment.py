@@ -484,6 +484,9 @@ class RunResult:
     metrics: dict
     path: Path | None = None
     train_seconds: float = math.nan
+    batched_with: int = 1
+    """How many runs trained side by side with this one (:mod:`pppo_lite.fast.seeds`); its
+    History's ``wall_time`` is then the group's clock, ``train_seconds`` its share of it."""
 
     @property
     def algo(self) -> str:
@@ -552,7 +555,8 @@ def _write_record(path: Path, record: dict) -> None:
 def _record_to_result(record: dict, path: Path | None) -> RunResult:
     spec = RunSpec(record["algo"], record["module"], record["config_class"], record["config"])
     return RunResult(spec, core.History.from_dict(record["history"]), dict(record["metrics"]),
-                     path, float(record.get("train_seconds", math.nan)))
+                     path, float(record.get("train_seconds", math.nan)),
+                     int(record.get("batched_with", 1)))
 
 
 def _check_record(record: dict, result: RunResult) -> None:
