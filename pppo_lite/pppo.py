@@ -248,10 +248,9 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     obs = f32(batch.obs[m])
     t = np.broadcast_to(np.arange(len(m))[:, None], m.shape)[m]      # each column from t = 0
     time_left = None if agent.horizon is None else f32(1.0 - t / agent.horizon)
-    critic = fast_ops.values if cfg.fast and fast_ops.supports(agent, cfg) else PPPOAgent.values
     with torch.no_grad():          # one pass over the states and their successors
         both = None if time_left is None else torch.cat([time_left, time_left - 1 / agent.horizon])
-        v_all, vc_all = critic(agent, torch.cat([obs, f32(batch.next_obs[m])]), both)
+        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]), both)
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()

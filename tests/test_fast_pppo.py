@@ -159,20 +159,3 @@ def _swap_activations(net, new):
             setattr(net, name, new())
         else:
             _swap_activations(m, new)
-
-
-@pytest.mark.parametrize("critic_time", [False, True])
-def test_fast_values_equal_the_agents_torch_pass(critic_time):
-    env = pppo_lite.make_vec("CartPoleLeft-v0", 4)
-    rng, gen = core.make_generators(2)
-    cfg = PPPOConfig(critic_time=critic_time)
-    agent = pppo.make_agent(env, cfg, gen)
-    assert (agent.horizon is not None) == critic_time
-    obs = torch.randn(300, 4, generator=torch.Generator().manual_seed(1))
-    time_left = torch.rand(300) if critic_time else None
-    with torch.no_grad():
-        want = agent.values(obs, time_left)
-    got = fast_pppo.values(agent, obs, time_left)
-    for g, w in zip(got, want):
-        assert g.shape == w.shape == (300,) and float(w.std()) > 1e-3
-        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)

@@ -109,4 +109,6 @@ def test_the_process_backend_runs_batched_groups_to_the_serial_results(tmp_path)
     batched = ex.run_all(specs, tmp_path / "process", backend="process", workers=2)
     serial = ex.run_all(specs, tmp_path / "serial", backend="serial")
     assert all(a.history.same_as(b.history) for a, b in zip(batched, serial))
+    assert [r.batched_with for r in batched] == [2, 2, 2, 2]
+    assert [r.batched_with for r in serial] == [1, 1, 1, 1]
     assert len(list((tmp_path / "process").glob("*.json"))) == 4

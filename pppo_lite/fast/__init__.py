@@ -13,7 +13,7 @@ most of those calls.
 
 * :mod:`pppo_lite.fast.nets`: numpy forward and backward passes of sigmoid/tanh MLPs, and a
   two-action sampler (drop-ins for ``net(obs)``, autograd, and :func:`core.sample_categorical`).
-* :mod:`pppo_lite.fast.pppo`: PPPO's PPO-clip steps, g_C, step KL, value pass and fit by those
+* :mod:`pppo_lite.fast.pppo`: PPPO's PPO-clip steps, g_C, step KL and value fit by those
   passes, the KL projection's Fisher-vector products as a forward-mode and a backward pass, and
   GAE over whole episodes as one matrix product.
 * :mod:`pppo_lite.fast.cpo`: CPO's Fisher-vector products through the logits' Jacobian, both

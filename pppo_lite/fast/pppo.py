@@ -12,7 +12,6 @@ fast                       reference                                   equal to
 :func:`step_kl`            :func:`pppo_lite.pppo_extensions.step_kl`   float32 rounding
 :func:`kl_direction`       :func:`pppo_lite.pppo_extensions.kl_direction`  float32 rounding
 :func:`fit_critics`        :func:`pppo_lite.pppo.fit_critics`          float32 rounding
-:func:`values`             :meth:`pppo_lite.networks.PPPOAgent.values`  float32 rounding
 :func:`episode_gae`        :func:`pppo_lite.pppo.episode_advantages`   float64 rounding
 =========================  ==========================================  =======================
 
@@ -39,7 +38,7 @@ from pppo_lite.fast.nets import (numpy_backprop_supported, numpy_backward, numpy
                                  numpy_forward_cached)
 
 __all__ = ["supports", "policy_at", "cost_grad", "ppo_clip_steps", "step_kl", "kl_direction",
-           "fisher_product", "fit_critics", "values", "episode_gae", "clip_surrogate_grad"]
+           "fisher_product", "fit_critics", "episode_gae", "clip_surrogate_grad"]
 
 
 def supports(agent, cfg) -> bool:
@@ -219,17 +218,6 @@ def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k, damping: float = 
     fvp = fisher_product(fwd, damping)
     return core.conjugate_gradient(lambda v: torch.from_numpy(fvp(v.numpy())),
                                    cost_grad.detach(), iters)
-
-
-def values(agent, obs: torch.Tensor, time_left: torch.Tensor | None = None
-           ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V(s), V_C(s)), each (B,): the numpy pass of ``agent.values`` (the batch's states and
-    successors, once per iteration)."""
-    feat = numpy_forward(agent.shared, obs.numpy())
-    if agent.horizon is not None:            # the remaining time, as networks.PPPOAgent.critic_features
-        feat = np.concatenate([feat, time_left.numpy().reshape(-1, 1).astype(feat.dtype)], 1)
-    return (torch.from_numpy(numpy_forward(agent.v_head, feat)[:, 0]),
-            torch.from_numpy(numpy_forward(agent.vc_head, feat)[:, 0]))
 
 
 def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
