@@ -138,7 +138,8 @@ def kl_direction(agent, data, cost_grad: torch.Tensor, dist_k, damping: float = 
                  iters: int = 10, subsample: float = 1.0) -> torch.Tensor:
     """Return H^{-1} g_C, H (+ damping I) the Fisher matrix of pi at theta_k (``dist_k``, from
     :func:`pppo_lite.pppo.policy_at`): the direction of PCPO's KL projection (Yang et al. 2020,
-    Eq. 6). ``subsample`` < 1 estimates H on every round(1/subsample)-th state of the batch."""
+    Eq. 6). ``subsample`` < 1 estimates H on every round(1/subsample)-th state of the batch.
+    Fast drop-in (numpy forward-mode and backward passes): :func:`pppo_lite.fast.pppo.kl_direction`."""
     obs = core.fisher_states(data.obs, subsample)
     if obs.shape[0] == data.obs.shape[0]:
         return core.fisher_solve(agent.policy, data.obs, dist_k, cost_grad, damping, iters)
