@@ -231,13 +231,14 @@ def test_a_failing_run_is_reported_and_the_others_are_saved(tmp_path):
 
 def test_ray_backend_on_a_local_instance(tmp_path):
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'pppo_lite[ray]')")
-    specs = ex.plan("random", [0, 1], iterations=3) + ex.plan("lagrangian", [0, 1], iterations=2)
-    assert [len(t) for t in ex.batch_groups(specs, 2)] == [1, 1, 2]   # the seeds batched
+    specs = (ex.plan("random", [0, 1], iterations=3) + ex.plan("lagrangian", [0, 1], iterations=2)
+             + ex.plan("ppo", [0], iterations=2))
+    assert [len(t) for t in ex.batch_groups(specs, 2)] == [2, 2, 1]   # the seeds batched
     on_ray = ex.run_all(specs, tmp_path / "ray", backend="ray", workers=2)
     serial = ex.run_all(specs, tmp_path / "serial", backend="serial")
     assert all(a.history.same_as(b.history) for a, b in zip(on_ray, serial))
-    assert [r.batched_with for r in on_ray] == [1, 1, 2, 2]
-    assert len(mtimes(tmp_path / "ray")) == 4
+    assert [r.batched_with for r in on_ray] == [2, 2, 2, 2, 1]
+    assert len(mtimes(tmp_path / "ray")) == 5
 
 
 # ----------------------------------------------------------------------- grids

@@ -21,6 +21,7 @@ def histories(records):
     ("pppo", dict(iterations=4, episodes_per_batch=60, projection="kl")),
     ("cpo", dict(iterations=10)),
     ("lagrangian", dict(iterations=10)),
+    ("random", dict(iterations=10)),            # its own act_fn, called run by run
 ])
 def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields):
     # The whole History (every logged diagnostic, every iteration) bit for bit; only the wall
@@ -94,7 +95,7 @@ def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     assert [len(t) for t in ex.batch_groups(ten, 2)] == [5, 5]
     assert [len(t) for t in ex.batch_groups(five, 2)] == [3, 2]
     assert [len(t) for t in ex.batch_groups(five, 8)] == [1] * 5
-    mixed = ex.plan("random", [0, 1], iterations=3) + ex.plan("cpo", [0, 1], iterations=3) \
+    mixed = ex.plan("ppo", [0, 1], iterations=3) + ex.plan("cpo", [0, 1], iterations=3) \
         + ex.plan("sdqn", [0])
     tasks = ex.batch_groups(mixed, 1)
     assert [[s.run_id for s in t] for t in tasks] == [[mixed[0].run_id], [mixed[1].run_id],

@@ -21,7 +21,7 @@ from scipy.special import expit as _expit
 from torch import nn
 
 __all__ = ["numpy_forward", "numpy_forward_cached", "numpy_backward", "numpy_backprop_supported",
-           "sample_categorical"]
+           "sample_categorical", "sample_two_actions"]
 
 
 def sample_categorical(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -32,12 +32,19 @@ def sample_categorical(logits: np.ndarray, rng: np.random.Generator) -> tuple[np
     if logits.ndim != 2 or logits.shape[1] != 2:
         from pppo_lite.core import sample_categorical as reference
         return reference(logits, rng)
-    l0, l1 = logits[:, 0], logits[:, 1]
+    return sample_two_actions(logits, lambda total: rng.random(len(total)))
+
+
+def sample_two_actions(logits: np.ndarray, uniforms) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_categorical` for logits of shape (..., 2), the uniforms given by
+    ``uniforms(total)`` (an array shaped like ``total``, one U(0, 1) per row): several runs'
+    rows at once, each run drawing from its own generator (:mod:`pppo_lite.fast.seeds`)."""
+    l0, l1 = logits[..., 0], logits[..., 1]
     m = np.maximum(l0, l1)
     z0, z1 = l0 - m, l1 - m
     e0 = np.exp(z0)
     total = e0 + np.exp(z1)                      # cdf[:, -1] of the general case
-    u = rng.random(len(total)) * total           # u < total: the last action is never passed
+    u = uniforms(total) * total                  # u < total: the last action is never passed
     act = (e0 < u).astype(np.int64)
     return act, np.where(act == 1, z1, z0) - np.log(total)
 

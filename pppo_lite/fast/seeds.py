@@ -36,10 +36,10 @@ from pppo_lite.fast import nets
 
 __all__ = ["BATCHED_ALGOS", "MAX_GROUP", "Rendezvous", "run_group", "stack_key", "batchable"]
 
-BATCHED_ALGOS = frozenset({"pppo", "cpo", "lagrangian"})
-"""The agents whose ``train`` collects whole-episode batches with ``core.collect_episodes`` and
-acts with a :class:`pppo_lite.core.PolicyActor`. (The random agent's draw costs next to nothing,
-and one stacked CartPole step costs about what its five small ones do: batched it is slower.)"""
+BATCHED_ALGOS = frozenset({"pppo", "cpo", "lagrangian", "random"})
+"""The agents whose ``train`` collects whole-episode batches with ``core.collect_episodes``. The
+first three act through a :class:`pppo_lite.core.PolicyActor` (one stacked forward for all
+runs); the random agent's draws are its own, taken run by run on its slice of the stacked env."""
 
 MAX_GROUP = 5
 """At most this many runs per group: the report's 5 seeds of a configuration."""
@@ -90,15 +90,16 @@ class _StackedCartPole:
 
 
 def _stacked_policy(actors: Sequence):
-    """Return ``act(obs (k, n, obs_dim), live) -> [(act, logp) or None per run]`` taking every
-    run's :class:`pppo_lite.core.PolicyActor` step in one numpy pass, or None where the actors
-    are not all two-action softmax policies of one numpy-evaluable shape.
+    """Return ``act(obs (k, n, obs_dim), live) -> (actions (k n,), log-probabilities (k n,))``
+    taking every run's :class:`pppo_lite.core.PolicyActor` step in one numpy pass, or None where
+    the actors are not all two-action softmax policies of one numpy-evaluable shape.
 
     The logits are the layers of :func:`pppo_lite.fast.numpy_forward` with the k runs' weights
     stacked on a leading axis (a stacked matrix product is the same product per run: numpy hands
-    each slice to the same BLAS call), and the draw is :func:`pppo_lite.fast.sample_categorical`'s
-    arithmetic on all rows, each run's uniforms drawn from its own generator, only for the runs
-    still collecting (as each would draw alone)."""
+    each slice to the same BLAS call), and the draw is
+    :func:`pppo_lite.fast.nets.sample_two_actions` on all rows, each run's uniforms from its own
+    generator and only for the runs in ``live`` (as each would draw alone); the rows of the
+    others get valid actions from fixed uniforms, which no run records."""
     if not all(type(a) is core.PolicyActor and type(a.policy) is core.CategoricalPolicy
                for a in actors):
         return None
@@ -125,7 +126,7 @@ def _stacked_policy(actors: Sequence):
         return None
     rngs = [a.rng for a in actors]
 
-    def act(obs: np.ndarray, live: Sequence[int]) -> list:
+    def act(obs: np.ndarray, live: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         x = np.asarray(obs, dtype=np.float32)
         for layer in layers:
             if isinstance(layer, tuple):
@@ -134,22 +135,15 @@ def _stacked_policy(actors: Sequence):
                     x += layer[1]
             else:
                 x = layer(x)
-        logits = x.astype(np.float64)
-        l0, l1 = logits[..., 0], logits[..., 1]
-        m = np.maximum(l0, l1)
-        z0, z1 = l0 - m, l1 - m
-        e0 = np.exp(z0)
-        total = e0 + np.exp(z1)
-        u = np.full(total.shape, 0.5)
-        for i in live:
-            u[i] = rngs[i].random(total.shape[1])
-        u *= total
-        a = (e0 < u).astype(np.int64)
-        logp = np.where(a == 1, z1, z0) - np.log(total)
-        out = [None] * len(rngs)
-        for i in live:
-            out[i] = (a[i], logp[i])
-        return out
+
+        def uniforms(total):
+            u = np.full(total.shape, 0.5)
+            for i in live:
+                u[i] = rngs[i].random(total.shape[1])
+            return u
+
+        a, logp = nets.sample_two_actions(x.astype(np.float64), uniforms)
+        return a.reshape(-1), logp.reshape(-1)
 
     return act
 
@@ -171,21 +165,18 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
     length = [0] * k                            # the steps each run's batch has
     out: list = [None] * k
     live = list(range(k))
-    pad_act = pad_logp = None
+    pad = None                                  # (action, logp) of runs whose episodes all ended
     for t in range(max(a[3] for a in asks)):
         if stacked_act is not None:
-            acted = stacked_act(big_obs.reshape(k, n, -1), live)
+            act, logp = stacked_act(big_obs.reshape(k, n, -1), live)
         else:
-            acted = [None] * k
-            for i in live:
-                acted[i] = asks[i][1](big_obs[i * n:(i + 1) * n])
-        if pad_act is None:                     # stand-ins for runs whose episodes all ended
-            pad_act = np.zeros_like(np.asarray(acted[live[0]][0]))
-            pad_logp = np.zeros(n)
-        act = np.concatenate([np.asarray(acted[i][0]) if acted[i] is not None else pad_act
-                              for i in range(k)])
-        logp = np.concatenate([np.asarray(acted[i][1], dtype=np.float64)
-                               if acted[i] is not None else pad_logp for i in range(k)])
+            acted = {i: asks[i][1](big_obs[i * n:(i + 1) * n]) for i in live}
+            if pad is None:
+                pad = (np.zeros_like(np.asarray(acted[live[0]][0])), np.zeros(n))
+            act = np.concatenate([np.asarray(acted[i][0]) if i in acted else pad[0]
+                                  for i in range(k)])
+            logp = np.concatenate([np.asarray(acted[i][1], dtype=np.float64) if i in acted
+                                   else pad[1] for i in range(k)])
         next_obs, rew, term, trunc, info = stack.step(act)
         rows.add(big_obs, act, logp, rew, core._step_costs(info), next_obs, term, trunc, running)
         running = running & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
