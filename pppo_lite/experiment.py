@@ -63,6 +63,7 @@ to set them all to the same value (the report's one k for two loops).
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
@@ -890,16 +891,23 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     """Split ``todo`` into the tasks a parallel backend runs: the seeds of one configuration of
     an agent that :func:`pppo_lite.fast.seeds.batchable` says gains from it go together (at most
     :data:`~pppo_lite.fast.seeds.MAX_GROUP`, and small enough that ``workers`` workers all get
-    work), every other run alone. Tasks keep the order of their first run."""
-    size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / max(workers, 1))))
+    work), every other run alone. An agent whose runs are batched only in part
+    (:data:`~pppo_lite.fast.seeds.STEP_BATCHED_ALGOS`: sDQN's Q steps, not its env steps) gains
+    less from a larger group than from the workers sharing its seeds: its groups are split
+    over the workers too. Tasks keep the order of their first run."""
+    workers = max(workers, 1)
+    size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / workers)))
+    per_config = collections.Counter(spec.group_id for spec in todo)
     tasks: list[list[RunSpec]] = []
     open_task: dict[str, list[RunSpec]] = {}
     for spec in todo:
         if size == 1 or not fast_seeds.batchable(spec):
             tasks.append([spec])
             continue
+        cap = size if spec.algo not in fast_seeds.STEP_BATCHED_ALGOS \
+            else min(size, math.ceil(per_config[spec.group_id] / workers))
         task = open_task.get(spec.group_id)
-        if task is None or len(task) >= size:
+        if task is None or len(task) >= cap:
             task = open_task[spec.group_id] = []
             tasks.append(task)
         task.append(spec)

@@ -118,3 +118,43 @@ def test_the_stacked_networks_are_the_agents_networks():
     for hist in (fast, ref):
         assert hist["policy_updates"].max() >= 2 and np.isfinite(hist.last("eps"))
         assert np.isfinite(hist["q_loss"][1:]).all()
+
+
+def _weights(agent) -> list[np.ndarray]:
+    return [p.detach().numpy().copy() for net in (agent.q_r, agent.q_c, agent.q_t, agent.q_r_target,
+                                                  agent.q_c_target, agent.q_t_target)
+            for p in net.parameters()]
+
+
+def test_the_q_steps_of_several_runs_taken_as_one_are_each_runs_own_steps():
+    """Three runs' Q steps in one stacked pass (what seeds batched do) against each run's steps
+    alone: the same losses and weights bit for bit, a learning rate changed on one run only.
+    A run whose loss is not finite gets its error and keeps its weights; the others step on."""
+    fields = [dict(), dict(), dict(eps_source="q")]
+    made = [_agent_and_buffer(seed=s, **f) for s, f in enumerate(fields)]
+    alone = [(a, fast_sdqn.QUpdate(a)) for a, _ in made]
+    together = [copy.deepcopy(a) for a, _ in made]
+    steps = [fast_sdqn.QUpdate(a) for a in together]
+    for a, b, eps in zip([a for a, _ in alone], together, (0.3, -0.2, math.inf)):
+        a.eps = b.eps = eps
+    rngs = [np.random.default_rng(10 + s) for s in range(3)]
+    for k in range(12):
+        if k == 5:
+            for agent in (alone[1][0], together[1]):
+                agent.q_opt.param_groups[0]["lr"] = 3e-4
+        mbs = [buf.sample(64, rng) for (_, buf), rng in zip(made, rngs)]
+        want = [step(agent, mb, k) for (agent, step), mb in zip(alone, mbs)]
+        got = fast_sdqn.q_steps([(s, a, mb, k) for s, a, mb in zip(steps, together, mbs)])
+        assert got == want
+    for (a, _), b in zip(alone, together):
+        assert all(np.array_equal(x, y) for x, y in zip(_weights(a), _weights(b)))
+    bad = dict(made[2][1].sample(64, rngs[2]))
+    bad["rew"] = torch.full_like(bad["rew"], float("nan"))
+    before = _weights(together[2])
+    mbs = [buf.sample(64, rng) for (_, buf), rng in zip(made[:2], rngs[:2])] + [bad]
+    want = [step(agent, mb, 12) for (agent, step), mb in zip(alone[:2], mbs)]
+    got = fast_sdqn.q_steps([(s, a, mb, 12) for s, a, mb in zip(steps, together, mbs)])
+    assert got[:2] == want and isinstance(got[2], FloatingPointError)
+    assert all(np.array_equal(x, y) for x, y in zip(_weights(together[2]), before))
+    for (a, _), b in zip(alone[:2], together[:2]):
+        assert all(np.array_equal(x, y) for x, y in zip(_weights(a), _weights(b)))

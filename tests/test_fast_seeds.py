@@ -6,6 +6,7 @@ import pytest
 import pppo_lite
 from pppo_lite import core
 from pppo_lite import experiment as ex
+from pppo_lite.fast import sdqn as fast_sdqn
 from pppo_lite.fast import seeds as fast_seeds
 
 CRITERIA = ex.Criteria()
@@ -46,6 +47,41 @@ def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields):
         assert len(a) == fields["iterations"] and a.same_as(b)
     assert calls == [3] * fields["iterations"]
     assert all(r["batched_with"] == 3 for r in records)
+
+
+def test_a_batched_sdqn_group_takes_its_q_steps_together_and_trains_every_seed_as_alone():
+    # sDQN's Q steps (one every other env step) of the three runs meet and are taken as one
+    # stacked pass; each run's env is its own. Histories bit for bit, one run stopped early by
+    # a criterion (it leaves the group; the others go on without it).
+    fields = dict(total_steps=1_600, learning_starts=400, baseline_steps=200, policy_interval=200,
+                  policy_iters=5, batch_size=32, hidden_sizes=(32, 32))
+    specs = ex.plan("sdqn", [0, 1, 2], **fields)
+    assert all(fast_seeds.batchable(s) for s in specs)
+    assert not fast_seeds.batchable(ex.plan("sdqn", [0], fast=False, **fields)[0])
+    alone = histories([ex.run_spec(s, CRITERIA) for s in specs])
+    calls = []
+    q_steps = fast_sdqn.q_steps
+
+    def counting(asks):
+        calls.append(len(asks))
+        return q_steps(asks)
+
+    fast_sdqn.q_steps = counting
+    try:
+        records = fast_seeds.run_group(specs, CRITERIA)
+    finally:
+        fast_sdqn.q_steps = q_steps
+    together = histories(records)
+    assert all(len(a) == 8 and a.same_as(b) for a, b in zip(alone, together))
+    # one Q step per 2 valid transitions from the 400th on; the runs' counts differ a little
+    # (autoreset steps are not transitions), so the last meetings may lack a run
+    wanted = [(int(h["env_steps"][-1]) - 400) // 2 + 1 for h in alone]
+    assert sum(calls) == sum(wanted) and calls[:min(wanted)] == [3] * min(wanted)
+    short = ex.plan("sdqn", [3], **{**fields, "total_steps": 1_000})
+    mixed = histories(fast_seeds.run_group(specs[:2] + short, CRITERIA))
+    assert [len(h) for h in mixed] == [8, 8, 5]
+    assert mixed[0].same_as(alone[0]) and mixed[1].same_as(alone[1])
+    assert mixed[2].same_as(histories([ex.run_spec(short[0], CRITERIA)])[0])
 
 
 def test_runs_that_end_at_different_times_or_cannot_be_stacked_are_still_their_own():
@@ -95,6 +131,9 @@ def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     assert [len(t) for t in ex.batch_groups(ten, 2)] == [5, 5]
     assert [len(t) for t in ex.batch_groups(five, 2)] == [3, 2]
     assert [len(t) for t in ex.batch_groups(five, 8)] == [1] * 5
+    sdqn = ex.plan("sdqn", range(5))        # its groups are split over the workers as well
+    assert [len(t) for t in ex.batch_groups(sdqn + ten, 2)] == [3, 2, 5, 5]
+    assert [len(t) for t in ex.batch_groups(sdqn + ten, 1)] == [5, 5, 5]
     mixed = ex.plan("ppo", [0, 1], iterations=3) + ex.plan("cpo", [0, 1], iterations=3) \
         + ex.plan("sdqn", [0])
     tasks = ex.batch_groups(mixed, 1)

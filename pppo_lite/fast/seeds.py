@@ -1,27 +1,35 @@
 """Seeds batched: the runs of one configuration trained side by side, their episodes stepped in
-one vector env.
+one vector env, sDQN's Q steps taken as one.
 
 Why: an episode-batch agent (PPPO, CPO, PPO-Lagrangian, the random agent) spends much of a run
 in :func:`pppo_lite.core.collect_episodes`, and there the cost of a step is the fixed cost of a
 few dozen numpy calls (the env's physics, the cost decorator, the policy's forward pass), nearly
-the same for 5 sub-envs as for 300. Five seeds stepped as one vector env pay it once.
+the same for 5 sub-envs as for 300. Five seeds stepped as one vector env pay it once. sDQN
+spends most of a run in its Q step (one every other env step, on three small networks): the
+steps of five runs as one stacked pass pay the per-call cost once.
 
 How: :func:`run_group` runs each spec's ``train`` unchanged, each in its own thread, with
-:data:`pppo_lite.core._ROLLOUT` pointing that thread's ``collect_episodes`` at one shared
-:class:`Rendezvous`. When every run still training has asked for its batch, the last one to ask
-collects them all: it resets each run's own env with the seed drawn from the run's own
-generator (as ``collect_episodes`` does), copies the start states into one stacked env of all
-their sub-envs, and at each step calls every unfinished run's ``act_fn`` on its slice of the
-observations and steps the stacked env once. Each run gets the Batch ``collect_episodes`` would
-have given it: the same valid transitions, bit for bit (``tests/test_fast_seeds.py`` holds the
-trained Histories equal to serial runs). Only the entries after a sub-env's episode ended
-(``valid`` False, read by no loss) can differ, since the stacked env autoresets those sub-envs
-from its own generator. The updates take turns under the GIL: no time is gained there, and none
-lost.
+:data:`pppo_lite.core._ROLLOUT` pointing that thread's ``collect_episodes`` and
+:data:`pppo_lite.fast.sdqn._BATCH` its :class:`~pppo_lite.fast.sdqn.QUpdate` calls at one shared
+:class:`Rendezvous`. When every run still training has handed in a call, the last one to do so
+answers them all.
 
-Stacked here: Gymnasium's CartPole physics (:class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`, the
-report's tasks) under the cost decorator. Requests for any other env are collected one by one
-by the reference.
+* Episodes: it resets each run's own env with the seed drawn from the run's own generator (as
+  ``collect_episodes`` does), copies the start states into one stacked env of all their
+  sub-envs, and at each step calls every unfinished run's ``act_fn`` on its slice of the
+  observations and steps the stacked env once. Each run gets the Batch ``collect_episodes``
+  would have given it: the same valid transitions, bit for bit. Only the entries after a
+  sub-env's episode ended (``valid`` False, read by no loss) can differ, since the stacked env
+  autoresets those sub-envs from its own generator. Stacked here: Gymnasium's CartPole physics
+  (:class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`, the report's tasks) under the cost decorator;
+  requests for any other env are collected one by one by the reference.
+* sDQN's Q steps: :func:`pppo_lite.fast.sdqn.q_steps` on all of them, each run's minibatch drawn
+  by the run itself from its own buffer and generator; each run's env is stepped by its own
+  thread as before. The runs' counts of Q steps differ a little (a step that autoresets a
+  sub-env is no transition), so a meeting takes whatever steps the runs hand in.
+
+``tests/test_fast_seeds.py`` holds the trained Histories equal to serial runs, bit for bit. The
+rest of each run's work takes turns under the GIL: no time is gained there, and none lost.
 """
 from __future__ import annotations
 
@@ -33,13 +41,19 @@ import numpy as np
 
 from pppo_lite import cmdp, core
 from pppo_lite.fast import nets
+from pppo_lite.fast import sdqn as fast_sdqn
 
-__all__ = ["BATCHED_ALGOS", "MAX_GROUP", "Rendezvous", "run_group", "stack_key", "batchable"]
+__all__ = ["BATCHED_ALGOS", "STEP_BATCHED_ALGOS", "MAX_GROUP", "Rendezvous", "run_group",
+           "stack_key", "batchable"]
 
 BATCHED_ALGOS = frozenset({"pppo", "cpo", "lagrangian", "random"})
 """The agents whose ``train`` collects whole-episode batches with ``core.collect_episodes``. The
 first three act through a :class:`pppo_lite.core.PolicyActor` (one stacked forward for all
 runs); the random agent's draws are its own, taken run by run on its slice of the stacked env."""
+
+STEP_BATCHED_ALGOS = frozenset({"sdqn"})
+"""The agents whose per-step Q updates (:class:`pppo_lite.fast.sdqn.QUpdate`, its ``fast``
+config) are taken together on any env: their envs are stepped run by run."""
 
 MAX_GROUP = 5
 """At most this many runs per group: the report's 5 seeds of a configuration."""
@@ -201,11 +215,16 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
 
 
 class Rendezvous:
-    """Where the threads of :func:`run_group` hand in their ``collect_episodes`` calls.
+    """Where the threads of :func:`run_group` hand in their ``collect_episodes`` calls and sDQN's
+    Q steps (:class:`pppo_lite.fast.sdqn.QUpdate`).
 
-    A run's thread holds the baton (:meth:`enter`) whenever it computes, and gives it up only
-    while it waits for its batch, so the runs' updates take turns instead of contending for the
-    GIL (many short torch calls from several threads at once run several times slower)."""
+    When every run still training has handed one in, the last to do so answers them all: the
+    collections of stackable envs in one stacked env, the Q steps of one
+    :meth:`~pppo_lite.fast.sdqn.QUpdate.key` in one :func:`~pppo_lite.fast.sdqn.q_steps` pass,
+    anything else one by one. A run's thread holds the baton (:meth:`enter`) whenever it
+    computes, and gives it up only while it waits for its answer, so the runs' other work takes
+    turns instead of contending for the GIL (many short torch calls from several threads at
+    once run several times slower)."""
 
     def __init__(self, n_runs: int):
         self.baton = threading.Lock()
@@ -217,20 +236,11 @@ class Rendezvous:
 
     def collect(self, env, act_fn, rng, max_steps: int = 100_000) -> core.Batch:
         """``core.collect_episodes(env, act_fn, rng, max_steps)``, taken with the other runs'."""
-        me = threading.get_ident()
-        self.baton.release()
-        try:
-            with self._cond:
-                self._asks[me] = (env, act_fn, rng, max_steps)
-                self._maybe_collect()
-                while me not in self._answers:
-                    self._cond.wait()
-                answer = self._answers.pop(me)
-        finally:
-            self.baton.acquire()
-        if isinstance(answer, BaseException):
-            raise answer
-        return answer
+        return self._ask("collect", (env, act_fn, rng, max_steps))
+
+    def q_step(self, update, agent, mb: dict, iteration: int) -> float:
+        """``update(agent, mb, iteration)`` (sDQN's Q step), taken with the other runs'."""
+        return self._ask("q_step", (update, agent, mb, iteration))
 
     def enter(self) -> None:
         """A run's thread starts: it computes only while it holds the baton."""
@@ -242,34 +252,66 @@ class Rendezvous:
         self.baton.release()
         with self._cond:
             self._live -= 1
-            self._maybe_collect()
+            self._maybe_answer()
 
-    def _maybe_collect(self) -> None:
+    def _ask(self, kind: str, ask: tuple):
+        me = threading.get_ident()
+        self.baton.release()
+        try:
+            with self._cond:
+                self._asks[me] = (kind, ask)
+                self._maybe_answer()
+                while me not in self._answers:
+                    self._cond.wait()
+                answer = self._answers.pop(me)
+        finally:
+            self.baton.acquire()
+        if isinstance(answer, BaseException):
+            raise answer
+        return answer
+
+    def _maybe_answer(self) -> None:
         if not self._asks or len(self._asks) < self._live:
             return
         asks, self._asks = self._asks, {}
+        hooks = getattr(core._ROLLOUT, "hook", None), getattr(fast_sdqn._BATCH, "hook", None)
+        core._ROLLOUT.hook = fast_sdqn._BATCH.hook = None     # this thread answers for itself
+        try:
+            self._answer_collects({t: a for t, (kind, a) in asks.items() if kind == "collect"})
+            self._answer_q_steps({t: a for t, (kind, a) in asks.items() if kind == "q_step"})
+        finally:
+            core._ROLLOUT.hook, fast_sdqn._BATCH.hook = hooks
+            self._cond.notify_all()
+
+    def _answer_collects(self, asks: dict) -> None:
         groups: dict = {}
         for tid, ask in asks.items():
             groups.setdefault(stack_key(ask[0]), []).append(tid)
-        hook, core._ROLLOUT.hook = getattr(core._ROLLOUT, "hook", None), None
-        try:
-            for key, tids in groups.items():
-                if key is None or len(tids) == 1:
-                    for tid in tids:
-                        self._answers[tid] = _reference(*asks[tid])
-                    continue
-                try:
-                    stack = self._stacks.get((key, len(tids)))
-                    if stack is None:
-                        stack = self._stacks[(key, len(tids))] = _StackedCartPole(
-                            asks[tids[0]][0], len(tids))
-                    batches = _collect_stacked(stack, [asks[t] for t in tids])
-                except Exception as e:  # noqa: BLE001 - every run of the stack gets the error
-                    batches = [e] * len(tids)
-                self._answers.update(zip(tids, batches))
-        finally:
-            core._ROLLOUT.hook = hook
-            self._cond.notify_all()
+        for key, tids in groups.items():
+            if key is None or len(tids) == 1:
+                for tid in tids:
+                    self._answers[tid] = _reference(*asks[tid])
+                continue
+            try:
+                stack = self._stacks.get((key, len(tids)))
+                if stack is None:
+                    stack = self._stacks[(key, len(tids))] = _StackedCartPole(
+                        asks[tids[0]][0], len(tids))
+                batches = _collect_stacked(stack, [asks[t] for t in tids])
+            except Exception as e:  # noqa: BLE001 - every run of the stack gets the error
+                batches = [e] * len(tids)
+            self._answers.update(zip(tids, batches))
+
+    def _answer_q_steps(self, asks: dict) -> None:
+        groups: dict = {}
+        for tid, ask in sorted(asks.items(), key=lambda item: id(item[1][0])):   # a stable order
+            groups.setdefault(ask[0].key(ask[1], ask[2]), []).append(tid)
+        for tids in groups.values():
+            try:
+                losses = fast_sdqn.q_steps([asks[t] for t in tids])
+            except Exception as e:  # noqa: BLE001 - every run of the stack gets the error
+                losses = [e] * len(tids)
+            self._answers.update(zip(tids, losses))
 
 
 def _reference(env, act_fn, rng, max_steps):
@@ -289,13 +331,13 @@ def run_group(specs: Sequence, criteria) -> list:
 
     def work(i: int) -> None:
         rendezvous.enter()
-        core._ROLLOUT.hook = rendezvous.collect
+        core._ROLLOUT.hook, fast_sdqn._BATCH.hook = rendezvous.collect, rendezvous.q_step
         try:
             out[i] = experiment.run_spec(specs[i], criteria)
         except Exception as e:  # noqa: BLE001 - reported per run by the caller
             out[i] = e
         finally:
-            core._ROLLOUT.hook = None
+            core._ROLLOUT.hook = fast_sdqn._BATCH.hook = None
             rendezvous.leave()
 
     t0 = time.perf_counter()
@@ -319,7 +361,10 @@ _STACKABLE_IDS: dict[str, bool] = {}
 
 def batchable(spec) -> bool:
     """Whether ``spec`` gains from :func:`run_group`: an episode-batch agent on an env this
-    module stacks (decided once per env id, from a one-sub-env copy)."""
+    module stacks (decided once per env id, from a one-sub-env copy), or sDQN with its fast Q
+    step."""
+    if spec.algo in STEP_BATCHED_ALGOS:
+        return bool(spec.config.get("fast", True))
     if spec.algo not in BATCHED_ALGOS:
         return False
     env_id = spec.config.get("env_id")
