@@ -20,7 +20,17 @@ SMALL = {
 }
 
 
-@pytest.mark.parametrize("algo", sorted(ex.ALGORITHMS))
+# The package's own agents: other test modules register stand-ins (test_experiment's "fake"),
+# and which of them are registered at collection time depends on the order pytest imports files.
+PACKAGE_AGENTS = sorted(a for a, entry in ex.ALGORITHMS.items()
+                        if entry.module.startswith("pppo_lite."))
+
+
+def test_the_contract_covers_every_agent_of_the_package():
+    assert set(SMALL) == set(PACKAGE_AGENTS)       # a new agent needs its small budget above
+
+
+@pytest.mark.parametrize("algo", PACKAGE_AGENTS)
 def test_every_agent_has_the_one_train_signature(algo):
     _, train = ex.load_algorithm(algo)
     params = inspect.signature(train).parameters
