@@ -149,6 +149,7 @@ class _Bank:
                 setattr(u, name, getattr(self, name)[row])
             u.views = _point(u.slots, u.flat, shapes)
             u.target_views = _point(u.target_slots, u.target_flat, shapes)
+            u.grad_views = _split(u.grad, shapes)
 
 
 class QUpdate:
@@ -160,7 +161,9 @@ class QUpdate:
     torch's Adam rule at the learning rate of ``agent.q_opt`` (so ``anneal_lr`` reaches it), and
     the Polyak average of the target networks. Built once per agent, before training; Adam's
     moments then live here (``exp_avg``, ``exp_avg_sq``), and ``agent.q_opt`` keeps no state.
-    The arithmetic is :func:`q_steps`'s, for one run or several at once.
+    :func:`q_steps` takes the same step for several runs at once, each run's numbers bit for bit
+    these (``tests/test_fast_sdqn.py``); one run alone takes it here, without the stacking's
+    per-call cost.
     """
 
     def __init__(self, agent):
@@ -171,10 +174,13 @@ class QUpdate:
             setattr(self, name, np.concatenate([p.detach().numpy().astype(np.float32).ravel()
                                                 for params in slots for p in params]))
         self.grad, self.exp_avg, self.exp_avg_sq = (np.zeros_like(self.flat) for _ in range(3))
+        self.views = _point(self.slots, self.flat, self.shapes)
+        self.target_views = _point(self.target_slots, self.target_flat, self.shapes)
+        self.grad_views = _split(self.grad, self.shapes)
         self.steps = 0
         group = agent.q_opt.param_groups[0]
         self.betas, self.adam_eps = tuple(group["betas"]), float(group["eps"])
-        _Bank([self])
+        self.bank = None                    # the rows it shares with other runs, once batched
 
     def key(self, agent, mb: dict) -> tuple:
         """Equal for the steps :func:`q_steps` can take as one: one architecture, minibatch size,
@@ -185,17 +191,88 @@ class QUpdate:
 
     def targets(self, agent, mb: dict):
         """(y_R, y_C, y_T) of :meth:`pppo_lite.sdqn.SDQNAgent.targets`, float32 (B,) each."""
-        bank = self.bank if self.bank.members == (self,) else _Bank([self])
-        return tuple(_targets(bank, self.acts, [agent], [mb])[0])
+        next_feat = mb["next_feat"].numpy()
+        logits = numpy_forward(agent.policy_k.logits_net, next_feat)
+        z = logits - logits.max(1, keepdims=True)
+        pi_next = np.exp(z - np.log(np.exp(z).sum(1, keepdims=True)))          # pi_k(.|x')
+        q_next = _forward(self.target_views, self.acts, next_feat)              # (3, B, A)
+        source = _forward(self.views, self.acts, next_feat) if agent.cfg.double_q else q_next
+        values = tuple(q.astype(np.float64) * agent.scale for q in source)
+        pi_star, _ = agent.solve_lp(*agent.lp_problem(None, values, pi_next.astype(np.float64)))
+        return _y(agent, mb, pi_star.astype(np.float32), pi_next, q_next)
 
     def __call__(self, agent, mb: dict, iteration: int) -> float:
         hook = getattr(_BATCH, "hook", None)
         if hook is not None:
             return hook(self, agent, mb, iteration)
-        (loss,) = q_steps([(self, agent, mb, iteration)])
-        if isinstance(loss, BaseException):
-            raise loss
-        return loss
+        cfg = agent.cfg
+        y = np.stack(list(self.targets(agent, mb)))                             # (3, B)
+        out, layers = _forward(self.views, self.acts, mb["feat"].numpy(), keep=True)
+        rows, act = np.arange(out.shape[1]), mb["act"].numpy()
+        err = out[:, rows, act] - y                                             # (3, B)
+        losses, d_err = _td_loss(err, cfg.loss)                                 # (3,), (3, B)
+        for name, value in zip(("q_r_loss", "q_c_loss", "q_t_loss"), losses):
+            core.check_finite(name, value, iteration)
+        delta = np.zeros_like(out)
+        delta[:, rows, act] = d_err / out.shape[1]                               # d loss / d out
+        for i in range(len(self.views) // 2 - 1, -1, -1):                        # backpropagation
+            x = layers[i]
+            np.matmul(delta.transpose(0, 2, 1), np.broadcast_to(x, (3, *x.shape[-2:])),
+                      out=self.grad_views[2 * i])
+            self.grad_views[2 * i + 1][...] = delta.sum(1)
+            if i > 0:
+                delta = np.matmul(delta, self.views[2 * i]) * self.acts[i - 1][1](x)
+        norm = float(np.sqrt(np.dot(self.grad, self.grad)))                     # clip the norm
+        coef = cfg.max_grad_norm / (norm + 1e-6)
+        if coef < 1.0:
+            self.grad *= np.float32(coef)
+        self._adam_step(agent.q_opt.param_groups[0]["lr"])
+        if cfg.tau >= 1.0:                                                       # Eq. (4)
+            self.target_flat[...] = self.flat
+        else:
+            self.target_flat *= np.float32(1.0 - cfg.tau)
+            self.target_flat += np.float32(cfg.tau) * self.flat
+        return float(losses.astype(np.float64).sum())
+
+    def _adam_step(self, lr: float) -> None:
+        """torch.optim.Adam's update of the stacked vector (no weight decay, no amsgrad)."""
+        beta1, beta2 = self.betas
+        self.steps += 1
+        g = self.grad
+        self.exp_avg += np.float32(1.0 - beta1) * (g - self.exp_avg)
+        self.exp_avg_sq *= np.float32(beta2)
+        self.exp_avg_sq += np.float32(1.0 - beta2) * g * g
+        bias1, bias2 = 1.0 - beta1 ** self.steps, 1.0 - beta2 ** self.steps
+        denom = np.sqrt(self.exp_avg_sq) / np.float32(np.sqrt(bias2))
+        denom += np.float32(self.adam_eps)
+        self.flat -= np.float32(lr / bias1) * (self.exp_avg / denom)
+
+
+
+def _y(agent, mb: dict, pi_star, pi_next, q_next) -> tuple:
+    """(y_R, y_C, y_T), float32 (B,) each, from pi*, pi_k and the target networks at x'."""
+    keep = 1.0 - mb["end"].numpy()
+    y_r = mb["rew"].numpy() / agent.scale + agent.gamma_r * keep * (pi_star * q_next[0]).sum(1)
+    y_c = mb["cost"].numpy() / agent.scale + agent.gamma * keep * (pi_next * q_next[1]).sum(1)
+    y_t = np.float32(1.0 / agent.scale) + agent.gamma * keep * (pi_next * q_next[2]).sum(1)
+    t = mb.get("t")
+    y_c, y_t = clip_targets(y_c, y_t, None if t is None else t.numpy(),
+                            int(round(agent.scale)), agent.gamma, agent.scale,
+                            agent.cfg.clip_q_t, agent.cfg.cost_bounds)
+    return tuple(np.asarray(y, dtype=np.float32) for y in (y_r, y_c, y_t))
+
+
+def _td_loss(err: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """The TD losses (mean over the last axis) of the errors ``err`` and their derivatives."""
+    if kind == "huber":                                                  # smooth L1, beta 1
+        small = np.abs(err) < 1.0
+        return np.where(small, 0.5 * err * err, np.abs(err) - 0.5).mean(-1), np.clip(err, -1.0, 1.0)
+    return (err * err).mean(-1), 2.0 * err
+
+
+def _rows(arrays) -> np.ndarray:
+    """The runs' arrays stacked on a new leading axis (one run's: a view)."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
 
 
 def _forward(views, acts, x: np.ndarray, keep: bool = False):
@@ -216,7 +293,7 @@ def _targets(bank: _Bank, acts, agents, mbs) -> np.ndarray:
     """The targets (y_R, y_C, y_T) of every run of ``bank``, float32 (n, 3, B): the target (and,
     with ``double_q``, online) networks of all runs in one stacked pass, the LPs of all their
     next states in one :func:`solve_lp` call, the rest run by run."""
-    next_feat = np.stack([mb["next_feat"].numpy() for mb in mbs])[:, None]    # (n, 1, B, in)
+    next_feat = _rows([mb["next_feat"].numpy() for mb in mbs])[:, None]       # (n, 1, B, in)
     q_next = _forward(bank.target_views, acts, next_feat)                      # (n, 3, B, A)
     source = _forward(bank.views, acts, next_feat) if agents[0].cfg.double_q else q_next
     pis, problems = [], []
@@ -227,22 +304,16 @@ def _targets(bank: _Bank, acts, agents, mbs) -> np.ndarray:
         values = tuple(q.astype(np.float64) * agent.scale for q in source[r])
         problems.append(agent.lp_problem(None, values, pis[-1].astype(np.float64)))
     if all(a.solve_lp is solve_lp for a in agents):      # every state's LP is its own row
-        pi_all, _ = solve_lp(*(np.concatenate(col) for col in zip(*problems)))
-        pi_stars = np.split(pi_all, len(agents))
+        pi_all, _ = solve_lp(*(problems[0] if len(problems) == 1 else
+                               (np.concatenate(col) for col in zip(*problems))))
+        b = len(pi_all) // len(agents)
+        pi_stars = [pi_all[r * b:(r + 1) * b] for r in range(len(agents))]
     else:
         pi_stars = [a.solve_lp(*p)[0] for a, p in zip(agents, problems)]
     out = np.empty(q_next.shape[:3], dtype=np.float32)
     for r, (agent, mb) in enumerate(zip(agents, mbs)):
-        pi_star, pi_next, q = pi_stars[r].astype(np.float32), pis[r], q_next[r]
-        keep = 1.0 - mb["end"].numpy()
-        y_r = mb["rew"].numpy() / agent.scale + agent.gamma_r * keep * (pi_star * q[0]).sum(1)
-        y_c = mb["cost"].numpy() / agent.scale + agent.gamma * keep * (pi_next * q[1]).sum(1)
-        y_t = np.float32(1.0 / agent.scale) + agent.gamma * keep * (pi_next * q[2]).sum(1)
-        t = mb.get("t")
-        y_c, y_t = clip_targets(y_c, y_t, None if t is None else t.numpy(),
-                                int(round(agent.scale)), agent.gamma, agent.scale,
-                                agent.cfg.clip_q_t, agent.cfg.cost_bounds)
-        out[r] = [np.asarray(y, dtype=np.float32) for y in (y_r, y_c, y_t)]
+        out[r, 0], out[r, 1], out[r, 2] = _y(agent, mb, pi_stars[r].astype(np.float32), pis[r],
+                                             q_next[r])
     return out
 
 
@@ -255,19 +326,16 @@ def q_steps(asks: Sequence[tuple]) -> list:
     product per slice, and norms, Adam and Polyak averages act on each run's own row."""
     updates, agents, mbs, iterations = (list(col) for col in zip(*asks))
     u0, cfg = updates[0], agents[0].cfg
-    bank = u0.bank if u0.bank.members == tuple(updates) else _Bank(updates)
+    bank = u0.bank if u0.bank is not None and u0.bank.members == tuple(updates) \
+        else _Bank(updates)
     y = _targets(bank, u0.acts, agents, mbs)                                   # (n, 3, B)
-    feat = np.stack([mb["feat"].numpy() for mb in mbs])[:, None]               # (n, 1, B, in)
+    feat = _rows([mb["feat"].numpy() for mb in mbs])[:, None]                  # (n, 1, B, in)
     out, layers = _forward(bank.views, u0.acts, feat, keep=True)               # (n, 3, B, A)
-    at = np.broadcast_to(np.stack([mb["act"].numpy() for mb in mbs])[:, None, :, None],
-                         (*out.shape[:3], 1))
-    err = np.take_along_axis(out, at, 3)[..., 0] - y                           # (n, 3, B)
-    if cfg.loss == "huber":                                                    # smooth L1, beta 1
-        small = np.abs(err) < 1.0
-        losses = np.where(small, 0.5 * err * err, np.abs(err) - 0.5).mean(2)
-        d_err = np.clip(err, -1.0, 1.0)
-    else:
-        losses, d_err = (err * err).mean(2), 2.0 * err
+    n, k, b = out.shape[:3]
+    taken = (np.arange(n)[:, None, None], np.arange(k)[None, :, None], np.arange(b),
+             _rows([mb["act"].numpy() for mb in mbs])[:, None, :])            # Q(x, a) of the batch
+    err = out[taken] - y                                                       # (n, 3, B)
+    losses, d_err = _td_loss(err, cfg.loss)                                    # (n, 3), (n, 3, B)
     failed = {}
     for r, it in enumerate(iterations):
         try:
@@ -280,7 +348,7 @@ def q_steps(asks: Sequence[tuple]) -> list:
                     if len(failed) < len(asks) else [])
         return [failed[r] if r in failed else next(rest) for r in range(len(asks))]
     delta = np.zeros_like(out)
-    np.put_along_axis(delta, at, (d_err / out.shape[2])[..., None], 3)         # d loss / d out
+    delta[taken] = d_err / b                                                   # d loss / d out
     for i in range(len(bank.views) // 2 - 1, -1, -1):                          # backpropagation
         x = layers[i]
         np.matmul(np.swapaxes(delta, -1, -2), np.broadcast_to(x, (*out.shape[:2], *x.shape[-2:])),
