@@ -93,8 +93,8 @@ moments."""
 
 
 def _slots(nets) -> tuple[list, list]:
-    """Return (per parameter slot, layer by layer, weight then bias: the parameters of ``nets``,
-    MLPs of one architecture; their activations and derivatives)."""
+    """Return (slots, activations): per parameter slot (layer by layer, weight then bias) the
+    parameters of ``nets``, MLPs of one architecture, and their activations with derivatives."""
     linears = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
     acts = [type(m) for m in nets[0] if not isinstance(m, nn.Linear)]
     if any(a not in ACTIVATION_GRADS for a in acts) \
