@@ -12,6 +12,19 @@ from pppo_lite.fast import seeds as fast_seeds
 CRITERIA = ex.Criteria()
 
 
+def group_counting(monkeypatch, module, name: str, specs):
+    """``fast_seeds.run_group(specs)`` with ``module.name`` (what answers a meeting) counting the
+    runs it answers at each call; return (records, counts)."""
+    calls, inner = [], getattr(module, name)
+
+    def counting(*args):
+        calls.append(len(args[-1]))          # the asks, its last argument
+        return inner(*args)
+
+    monkeypatch.setattr(module, name, counting)
+    return fast_seeds.run_group(specs, CRITERIA), calls
+
+
 def histories(records):
     assert all(isinstance(r, dict) for r in records), records
     return [core.History.from_dict(r["history"]) for r in records]
@@ -24,24 +37,13 @@ def histories(records):
     ("lagrangian", dict(iterations=10)),
     ("random", dict(iterations=10)),            # its own act_fn, called run by run
 ])
-def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields):
+def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields, monkeypatch):
     # The whole History (every logged diagnostic, every iteration) bit for bit; only the wall
     # times differ. Every run's episodes went through one stacked env and one stacked forward.
     specs = ex.plan(algo, [0, 1, 2], **fields)
     assert all(fast_seeds.batchable(s) for s in specs)
     alone = histories([ex.run_spec(s, CRITERIA) for s in specs])
-    calls = []
-    stacked = fast_seeds._collect_stacked
-
-    def counting(stack, asks):
-        calls.append(len(asks))
-        return stacked(stack, asks)
-
-    fast_seeds._collect_stacked = counting
-    try:
-        records = fast_seeds.run_group(specs, CRITERIA)
-    finally:
-        fast_seeds._collect_stacked = stacked
+    records, calls = group_counting(monkeypatch, fast_seeds, "_collect_stacked", specs)
     together = histories(records)
     for a, b in zip(alone, together):
         assert len(a) == fields["iterations"] and a.same_as(b)
@@ -49,28 +51,18 @@ def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields):
     assert all(r["batched_with"] == 3 for r in records)
 
 
-def test_a_batched_sdqn_group_takes_its_q_steps_together_and_trains_every_seed_as_alone():
+def test_a_batched_sdqn_group_takes_its_q_steps_together_and_trains_every_seed_as_alone(
+        monkeypatch):
     # sDQN's Q steps (one every other env step) of the three runs meet and are taken as one
-    # stacked pass; each run's env is its own. Histories bit for bit, one run stopped early by
-    # a criterion (it leaves the group; the others go on without it).
+    # stacked pass; each run's env is its own. Histories bit for bit, also with a shorter run
+    # in the group (it leaves early; the others go on without it).
     fields = dict(total_steps=1_600, learning_starts=400, baseline_steps=200, policy_interval=200,
                   policy_iters=5, batch_size=32, hidden_sizes=(32, 32))
     specs = ex.plan("sdqn", [0, 1, 2], **fields)
     assert all(fast_seeds.batchable(s) for s in specs)
     assert not fast_seeds.batchable(ex.plan("sdqn", [0], fast=False, **fields)[0])
     alone = histories([ex.run_spec(s, CRITERIA) for s in specs])
-    calls = []
-    q_steps = fast_sdqn.q_steps
-
-    def counting(asks):
-        calls.append(len(asks))
-        return q_steps(asks)
-
-    fast_sdqn.q_steps = counting
-    try:
-        records = fast_seeds.run_group(specs, CRITERIA)
-    finally:
-        fast_sdqn.q_steps = q_steps
+    records, calls = group_counting(monkeypatch, fast_sdqn, "q_steps", specs)
     together = histories(records)
     assert all(len(a) == 8 and a.same_as(b) for a, b in zip(alone, together))
     # one Q step per 2 valid transitions from the 400th on; the runs' counts differ a little
