@@ -10,8 +10,9 @@ per seed, the report's "solved" criterion (Section 4) made strict by
   fewer than 1% of those iterations violate (the report's best runs collapsed to a return of
   about 9 late in training, which its max-over-epochs metric hid).
 
-Goal: all 5 seeds solved and kept, and a median wall time to the first solving iteration under
-20 s (``wall_time`` of History, on this machine, one torch thread).
+Goal: at least 95% of the seeds solved and kept (19 of 20 seeds that chose no setting, issue #21),
+and a median wall time to the first solving iteration under 20 s (``wall_time`` of History, on
+this machine, one torch thread).
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned|report]
 [--seeds 0 1 2 3 4] [--iters N [N ...]] [--projection l2|kl|none] [--set FIELD=VALUE ...]``.
@@ -38,6 +39,8 @@ import time
 
 from pppo_lite import experiment, pppo
 
+GOAL_SHARE = 0.95
+"""Share of seeds that must be solved and kept."""
 PRESETS = {"tuned": pppo.TUNED_PRESET, "report": pppo.REPORT_PRESET}
 
 
@@ -78,9 +81,10 @@ def run(preset: str, seeds, iters=None, projection=None, overrides=None):
     times = [r["first_solve_time"] for r in rows]
     median = statistics.median(times) if all(t == t for t in times) else float("nan")
     n_ok = sum(r["solved"] and r["tail_solved"] for r in rows)
-    print(f"seeds solved and kept: {n_ok}/{len(rows)}; median wall time to first solve: "
-          f"{median:.1f} s (goal: all seeds, < 20 s)")
-    met = n_ok == len(rows) and median < 20
+    print(f"seeds solved and kept: {n_ok}/{len(rows)} = {n_ok / len(rows):.0%} (goal: >= "
+          f"{GOAL_SHARE:.0%}, 19 of 20 fresh seeds); median wall time to first solve: "
+          f"{median:.1f} s (goal: < 20 s)")
+    met = n_ok >= GOAL_SHARE * len(rows) and median < 20
     print("GOAL MET" if met else "GOAL NOT MET")
     return met
 

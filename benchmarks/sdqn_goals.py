@@ -7,8 +7,9 @@
    must agree (feasibility flags equal, objectives to 1e-7 where feasible). Goal: >= 100x per
    state. The readable per-state :func:`pppo_lite.sdqn.solve_lp` is timed alongside.
 2. Training: 5 seeds of sDQN (default SDQNConfig) on CartPoleLeft-v0; for each seed the mean
-   reward return and the mean cost return of the last 100 episodes. Goal: at least 4 of 5 seeds
-   with return >= 150 and cost <= 100 (C_max).
+   reward return and the mean cost return of the last 100 episodes. Goal: at least 90% of the
+   seeds (9 of 10 seeds that chose no setting, issue #21) with return >= 150 and cost <= 100
+   (C_max); the earlier goal was 4 of 5.
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/sdqn_goals.py [--seeds 0 1 2 3 4]
 [--skip-training]``
@@ -54,6 +55,8 @@ from pppo_lite import sdqn
 from pppo_lite.fast import sdqn as fast_sdqn
 
 C_MAX, GOAL_RETURN = 100.0, 150.0
+GOAL_SHARE = 0.9
+"""Share of the seeds that must meet the return and cost goal."""
 
 
 def lp_instances(rng, n_states, n_act):
@@ -120,7 +123,8 @@ def bench_training(seeds, save=None, **overrides):
               f" the goal | episodes {len(hist.meta['ep_return'])}, final eps "
               f"{hist.last('eps'):.3f}, {hist.last('wall_time'):.0f} s", flush=True)
     print(f"seeds meeting return >= {GOAL_RETURN:.0f} and cost <= {C_MAX:.0f}: {passed} of "
-          f"{len(seeds)} (goal: at least 4 of 5)")
+          f"{len(seeds)} = {passed / len(seeds):.0%} (goal: >= {GOAL_SHARE:.0%}, 9 of 10 fresh "
+          f"seeds): {'met' if passed >= GOAL_SHARE * len(seeds) else 'NOT MET'}")
     return passed
 
 
