@@ -1467,7 +1467,8 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                    ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Return v -> (H + damping I) v, H the Hessian of the mean KL(pi_k || pi_theta) over ``obs``
     at theta_k, by double backpropagation (:func:`fisher_vector_product`). Fast drop-in (the
-    logits' Jacobian): :func:`pppo_lite.fast.cpo.fisher_product`."""
+    network's Jacobian, for softmax and Gaussian policies):
+    :func:`pppo_lite.fast.cpo.fisher_product`."""
     params = [p for p in policy.parameters() if p.requires_grad]
     dist_k = detach_dist(policy_dist_params(policy, obs))
     return fisher_vector_product(lambda: policy_kl(policy, obs, dist_k).mean(), params, damping)

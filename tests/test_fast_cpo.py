@@ -1,7 +1,8 @@
 """The fast drop-ins of pppo_lite.fast.cpo held equal to their readable references in
 pppo_lite.core, and the fast pieces' own checks against autograd and explicit Hessians.
 
-* fast_cpo.fisher_product (the logits' Jacobian) against core.fisher_product (double backprop):
+* fast_cpo.fisher_product (the network's Jacobian: a softmax's logits, a Gaussian's means)
+  against core.fisher_product (double backprop) and an explicit autograd Hessian of the KL:
   the same matrix, so in float64 equal to 1e-10 relative; in float32 the two orders of summation
   differ by rounding, which 10 conjugate-gradient iterations amplify (by about the condition
   number of the damped Fisher matrix) to ~4e-5 relative in the step: checked to 1e-3. Where the
@@ -52,10 +53,57 @@ def test_jacobian_fisher_products_match_explicit_kl_hessian():
         for _ in range(3):
             v = torch.randn(h.shape[0], generator=gen, dtype=torch.float64)
             torch.testing.assert_close(fvp(v), h @ v + 0.1 * v, rtol=1e-10, atol=1e-12)
-    # Networks it cannot read fall back (None): a Gaussian head, a non-Sequential net.
-    gauss = core.make_policy(spaces.Box(-1, 1, (4,)), spaces.Box(-1, 1, (2,)), (3,), generator=gen)
-    assert fast_cpo.fisher_vector_product_jacobian(gauss, torch.zeros(2, 4)) is None
+    # Networks it cannot read fall back (None): a non-Sequential net, a head of another kind.
     assert fast_cpo.logits_jacobian(torch.nn.Linear(4, 2), torch.zeros(2, 4)) is None
+    gauss = core.GaussianPolicy(torch.nn.Linear(4, 2), 2)
+    assert fast_cpo.fisher_vector_product_jacobian(gauss, torch.zeros(2, 4)) is None
+    assert fast_cpo.fisher_vector_product_jacobian(torch.nn.Linear(4, 2), torch.zeros(2, 4)) is None
+
+
+def _gaussian_kl_hessian(policy, obs):
+    """Autograd's Hessian of theta -> mean_s KL(pi_k || pi_theta) for a diagonal Gaussian with
+    a state-independent log sigma, the KL written out in closed form here (not the policy's)."""
+    names = [(n, p.shape) for n, p in policy.named_parameters()]
+    mu_k, log_std_k = (x.detach() for x in policy.dist_params(obs))
+
+    def kl(theta):
+        tensors, i = {}, 0
+        for name, shape in names:
+            k = int(np.prod(shape))
+            tensors[name] = theta[i:i + k].view(shape)
+            i += k
+        net = {n.removeprefix("mean_net."): t for n, t in tensors.items() if n != "log_std"}
+        mu = torch.func.functional_call(policy.mean_net, net, (obs,))
+        ls = tensors["log_std"]
+        per_dim = (ls - log_std_k + (torch.exp(2 * log_std_k) + (mu_k - mu) ** 2)
+                   / (2 * torch.exp(2 * ls)) - 0.5)
+        return per_dim.sum(-1).mean()
+
+    return torch.autograd.functional.hessian(kl, core.flat_params(policy))
+
+
+@pytest.mark.parametrize("activation, hidden", [("tanh", (6, 4)), ("relu", (5,))])
+def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation, hidden):
+    # mu's Jacobian with diag(sigma^-2) on the mean network's parameters, 2 I on log sigma: the
+    # exact Hessian of the Gaussian KL at theta_k (sigma away from 1, so the weights matter).
+    gen = torch.Generator().manual_seed(11)
+    policy = core.make_policy(spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (3,)), hidden,
+                              activation, "orthogonal", gen).double()
+    with torch.no_grad():
+        policy.log_std.copy_(torch.tensor([-0.7, 0.2, 0.9]))
+    obs = torch.randn(40, 5, generator=gen, dtype=torch.float64)
+    h = _gaussian_kl_hessian(policy, obs)
+    fvp = fast_cpo.fisher_vector_product_jacobian(policy, obs, damping=0.1)
+    ref = core.fisher_product(policy, obs, 0.1)
+    for _ in range(3):
+        v = torch.randn(h.shape[0], generator=gen, dtype=torch.float64)
+        torch.testing.assert_close(fvp(v), h @ v + 0.1 * v, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(fvp(v), ref(v), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        fvp(torch.zeros(h.shape[0] + 1, dtype=torch.float64))
+    # A frozen log sigma leaves it out of the flat vector: the reference's business.
+    policy.log_std.requires_grad_(False)
+    assert fast_cpo.fisher_vector_product_jacobian(policy, obs) is None
 
 
 def test_fast_fisher_product_matches_the_double_backprop_reference():
@@ -84,11 +132,12 @@ def test_fast_fisher_product_is_the_reference_where_the_jacobian_does_not_apply(
                            core.fisher_product(policy, obs, 0.01)(x))
 
 
-def _update_problem():
-    env = pppo_lite.make_vec("CartPoleLeft-v0", 20)
+def _update_problem(env_id="CartPoleLeft-v0"):
+    env = pppo_lite.make_vec(env_id, 20)
     gen = torch.Generator().manual_seed(0)
     policy = core.make_policy(env.single_observation_space, env.single_action_space, (10,),
-                              "sigmoid", "truncated_normal", gen)
+                              "sigmoid" if env_id.startswith("CartPole") else "tanh",
+                              "truncated_normal", gen)
     rng = np.random.default_rng(0)
     batch = core.collect_episodes(env, lambda o: policy.act(o, rng), rng)
     v = batch.valid
@@ -131,6 +180,31 @@ def test_cpo_update_fast_matches_the_reference_in_every_case():
         assert i_fast["case"] == i_ref["case"] and i_fast["ls_steps"] == i_ref["ls_steps"]
         torch.testing.assert_close(x_fast, x_ref, rtol=1e-3, atol=1e-3 * float(x_ref.abs().max()))
         assert i_fast["kl_model"] == pytest.approx(i_ref["kl_model"], rel=1e-4)
+        seen.add(cpo.CASES[i_ref["case"]])
+    assert seen == {"trust_region", "dual_active", "recovery"}
+
+
+def test_cpo_update_fast_matches_the_reference_with_a_gaussian_policy():
+    # PointCircle's box of actions: the Gaussian's Jacobian products in the conjugate gradient.
+    # In float64, where the two products agree to ~1e-16 and the steps to ~1e-8 (10 conjugate-
+    # gradient iterations amplify rounding by about the damped Fisher matrix's condition number;
+    # in float32 that leaves ~2e-3 of the step's largest entry, too loose to tell a wrong product).
+    policy, *tensors = _update_problem("PointCircle-v0")
+    assert isinstance(policy, core.GaussianPolicy)
+    policy = policy.double()
+    obs, act, adv_rew, adv_cost, weight = (x.double() for x in tensors)
+    theta_k = core.flat_params(policy)
+    seen = set()
+    for c in (-5.0, 0.5, 50.0):
+        out = []
+        for fast in (True, False):
+            core.set_flat_params(policy, theta_k)
+            info = cpo.cpo_update(policy, obs, act, adv_rew, adv_cost, weight, c, 0.05, fast=fast)
+            out.append((core.flat_params(policy) - theta_k, info))
+        (x_fast, i_fast), (x_ref, i_ref) = out
+        assert i_fast["case"] == i_ref["case"] and i_fast["ls_steps"] == i_ref["ls_steps"]
+        torch.testing.assert_close(x_fast, x_ref, rtol=1e-6, atol=1e-6 * float(x_ref.abs().max()))
+        assert i_fast["kl_model"] == pytest.approx(i_ref["kl_model"], rel=1e-6)
         seen.add(cpo.CASES[i_ref["case"]])
     assert seen == {"trust_region", "dual_active", "recovery"}
 

@@ -16,7 +16,8 @@ fast                          reference                                   equal 
 
 Why: the report's policy has 72 parameters and the critics 64 hidden units, so on a CPU a CPO
 iteration is dominated by torch's fixed cost per call, not by arithmetic. For a softmax policy
-the Fisher matrix is J^T (diag p - p p^T) J / B with J the logits' Jacobian, computed once per
+the Fisher matrix is J^T (diag p - p p^T) J / B with J the logits' Jacobian (for a Gaussian
+policy J^T diag(sigma^-2) J / B with J the means', and 2 I on log sigma), computed once per
 update, so each of the ~20 conjugate-gradient products is two small matrix products instead of
 a double-backpropagation pass; the two critics are stacked along a leading axis and fitted in
 one batched pass with the gradient and Adam written out, without building autograd graphs; and
@@ -88,38 +89,70 @@ def logits_jacobian(net: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor, to
 
 def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                                    ) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    """Return v -> (H + damping I) v for a categorical policy, from the logits' Jacobian, or
-    None where :func:`logits_jacobian` does not apply (then use
-    :func:`pppo_lite.core.fisher_vector_product`).
+    """Return v -> (H + damping I) v for a categorical or diagonal-Gaussian policy, from the
+    Jacobian of its network's output, or None where :func:`logits_jacobian` does not apply (then
+    use :func:`pppo_lite.core.fisher_vector_product`).
 
-    For a softmax policy the Hessian of the mean KL(pi_k || pi_theta) at theta_k is exactly the
-    Fisher matrix H = (1/B) sum_s J_s^T (diag(p_s) - p_s p_s^T) J_s, J_s = d logits(s) / d theta
-    (the gradient of the KL with respect to the logits, p_s - p_k(s), vanishes at theta_k, so
-    the Gauss-Newton term is the whole Hessian). With J computed once (B x A x n numbers) each
-    product is two small matrix products instead of a double-backpropagation pass: on the
-    report's network (72 parameters) it is an order of magnitude cheaper. The same products as
-    :func:`pppo_lite.core.fisher_vector_product` up to rounding (``tests/test_fast_cpo.py``).
+    The Hessian of the mean KL(pi_k || pi_theta) at theta_k is a Gauss-Newton matrix: the
+    gradient of the KL with respect to the network's output vanishes at theta_k, so only the
+    KL's curvature in that output, carried back through J_s = d output(s) / d theta, remains.
+
+    * Softmax: H = (1/B) sum_s J_s^T (diag(p_s) - p_s p_s^T) J_s, J_s the logits' Jacobian.
+    * :class:`pppo_lite.core.GaussianPolicy` (mean mu(s), state-independent log sigma): the KL
+      is sum_j [(mu_j - mu_k,j)^2 / (2 sigma_j^2) + a function of log sigma_j alone with second
+      derivative 2 at theta_k], and no cross term survives at theta_k, so H is
+      (1/B) sum_s J_s^T diag(sigma^-2) J_s on the mean network's parameters (J_s the means'
+      Jacobian) and 2 I on log sigma.
+
+    With J computed once (B x A x n numbers) each product is two small matrix products instead
+    of a double-backpropagation pass: on the report's network (72 parameters) it is an order of
+    magnitude cheaper. The same products as :func:`pppo_lite.core.fisher_vector_product` up to
+    rounding (``tests/test_fast_cpo.py``).
     """
     if not (isinstance(damping, (int, float)) and math.isfinite(damping) and damping >= 0):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
-    if not isinstance(policy, core.CategoricalPolicy):
+    if isinstance(policy, core.CategoricalPolicy):
+        net, log_std = policy.logits_net, None
+    elif isinstance(policy, core.GaussianPolicy):
+        net, log_std = policy.mean_net, policy.log_std
+    else:
         return None
-    out = logits_jacobian(policy.logits_net, obs)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    net_params = [p for p in params if p is not log_std]
+    if [id(p) for p in net_params] != [id(p) for p in net.parameters()] \
+            or (log_std is not None and len(params) == len(net_params)):
+        return None     # a frozen layer or log sigma: the flat vector is not the Jacobian's
+    out = logits_jacobian(net, obs)
     if out is None:
         return None
-    logits, jac = out
+    outputs, jac = out
     n_states = jac.shape[0]
     jac2 = jac.reshape(-1, jac.shape[-1])                 # (B A, n)
-    probs = torch.softmax(logits, dim=-1)
+    if log_std is None:
+        probs = torch.softmax(outputs, dim=-1)
+        curvature = lambda jv: probs * (jv - (probs * jv).sum(-1, keepdim=True))  # noqa: E731
+        sigma_at = None
+    else:
+        inv_var = torch.exp(-2.0 * log_std.detach()).to(jac.dtype)
+        curvature = lambda jv: jv * inv_var                                    # noqa: E731
+        sigma_at = sum(p.numel() for p in params[:[id(p) for p in params].index(id(log_std))])
+    n_params = jac.shape[-1] + (0 if log_std is None else log_std.numel())
 
     def fvp(v: torch.Tensor) -> torch.Tensor:
         v = v.detach().to(jac.dtype)
-        if v.shape != jac.shape[-1:]:
+        if v.shape != (n_params,):
             raise ValueError(f"fisher_vector_product_jacobian: v has shape {tuple(v.shape)}, the "
-                             f"parameters ({jac.shape[-1]},)")
-        jv = (jac2 @ v).view(n_states, -1)                                # J v per state
-        u = probs * (jv - (probs * jv).sum(-1, keepdim=True))            # (diag p - p p^T) J v
-        return (u.reshape(-1) @ jac2) / n_states + damping * v
+                             f"parameters ({n_params},)")
+        if sigma_at is None:
+            v_net = v
+        else:
+            v_sigma = v[sigma_at:sigma_at + log_std.numel()]
+            v_net = torch.cat([v[:sigma_at], v[sigma_at + log_std.numel():]])
+        jv = (jac2 @ v_net).view(n_states, -1)                            # J v per state
+        hv = (curvature(jv).reshape(-1) @ jac2) / n_states
+        if sigma_at is not None:
+            hv = torch.cat([hv[:sigma_at], 2.0 * v_sigma, hv[sigma_at:]])
+        return hv + damping * v
 
     return fvp
 
@@ -131,9 +164,10 @@ JACOBIAN_MAX_ENTRIES = 2_000_000
 
 def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
                    ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Drop-in for :func:`pppo_lite.core.fisher_product`: v -> (H + damping I) v from the logits'
-    Jacobian (:func:`fisher_vector_product_jacobian`) for a categorical MLP whose Jacobian has at
-    most :data:`JACOBIAN_MAX_ENTRIES` entries; the reference (double backpropagation) otherwise."""
+    """Drop-in for :func:`pppo_lite.core.fisher_product`: v -> (H + damping I) v from the
+    network's Jacobian (:func:`fisher_vector_product_jacobian`) for a categorical or Gaussian MLP
+    policy whose Jacobian has at most :data:`JACOBIAN_MAX_ENTRIES` entries; the reference
+    (double backpropagation) otherwise."""
     n_params = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     fvp = None
     if n_params * obs.shape[0] <= JACOBIAN_MAX_ENTRIES:
