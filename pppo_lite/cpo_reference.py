@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pppo_lite.core import check_trust_region_problem, flat_params
+from pppo_lite.core import GaussianPolicy, check_trust_region_problem, flat_params
 from pppo_lite.cpo import CPOStep
 
 __all__ = ["solve_qcqp_cvxpy", "explicit_kl_hessian"]
@@ -99,13 +99,19 @@ def solve_qcqp_cvxpy(g, b, c: float, delta: float, H, tol: float = 1e-12) -> CPO
 
 def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     """Return the explicit Hessian of theta -> mean_s KL(pi_k(.|s) || pi_theta(.|s)) at theta_k,
-    the current parameters of a categorical ``policy`` (its ``logits_net``), by
-    ``torch.autograd.functional.hessian``: the Fisher matrix that
-    :func:`pppo_lite.core.fisher_product` and its fast drop-in apply without forming it. Cost
-    O(n_params^2); for checks on small nets and for the cvxpy comparison."""
-    net = policy.logits_net
-    named = [(n, p.shape) for n, p in net.named_parameters()]
-    logp_k = policy.log_probs(obs).detach()
+    the current parameters of a categorical ``policy`` (its ``logits_net``) or a
+    :class:`pppo_lite.core.GaussianPolicy` (its ``mean_net`` and ``log_std``), by
+    ``torch.autograd.functional.hessian`` of the KL written out here in closed form: the Fisher
+    matrix that :func:`pppo_lite.core.fisher_product` and its fast drop-in apply without forming
+    it. Cost O(n_params^2); for checks on small nets and for the cvxpy comparison."""
+    gaussian = isinstance(policy, GaussianPolicy)
+    named = [(n, p.shape) for n, p in policy.named_parameters()]
+    net = policy.mean_net if gaussian else policy.logits_net
+    prefix = "mean_net." if gaussian else "logits_net."
+    if gaussian:
+        mu_k, log_std_k = (x.detach() for x in policy.dist_params(obs))
+    else:
+        logp_k = policy.log_probs(obs).detach()
 
     def kl(theta):
         tensors, i = {}, 0
@@ -113,7 +119,14 @@ def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
             k = int(np.prod(shape))
             tensors[name] = theta[i:i + k].view(shape)
             i += k
-        logp = torch.log_softmax(torch.func.functional_call(net, tensors, (obs,)), dim=-1)
+        out = torch.func.functional_call(
+            net, {n.removeprefix(prefix): t for n, t in tensors.items() if n.startswith(prefix)},
+            (obs,))
+        if gaussian:
+            ls = tensors["log_std"]
+            return (ls - log_std_k + (torch.exp(2 * log_std_k) + (mu_k - out) ** 2)
+                    / (2 * torch.exp(2 * ls)) - 0.5).sum(-1).mean()
+        logp = torch.log_softmax(out, dim=-1)
         return (logp_k.exp() * (logp_k - logp)).sum(-1).mean()
 
     return torch.autograd.functional.hessian(kl, flat_params(policy))

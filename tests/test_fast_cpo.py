@@ -60,28 +60,6 @@ def test_jacobian_fisher_products_match_explicit_kl_hessian():
     assert fast_cpo.fisher_vector_product_jacobian(torch.nn.Linear(4, 2), torch.zeros(2, 4)) is None
 
 
-def _gaussian_kl_hessian(policy, obs):
-    """Autograd's Hessian of theta -> mean_s KL(pi_k || pi_theta) for a diagonal Gaussian with
-    a state-independent log sigma, the KL written out in closed form here (not the policy's)."""
-    names = [(n, p.shape) for n, p in policy.named_parameters()]
-    mu_k, log_std_k = (x.detach() for x in policy.dist_params(obs))
-
-    def kl(theta):
-        tensors, i = {}, 0
-        for name, shape in names:
-            k = int(np.prod(shape))
-            tensors[name] = theta[i:i + k].view(shape)
-            i += k
-        net = {n.removeprefix("mean_net."): t for n, t in tensors.items() if n != "log_std"}
-        mu = torch.func.functional_call(policy.mean_net, net, (obs,))
-        ls = tensors["log_std"]
-        per_dim = (ls - log_std_k + (torch.exp(2 * log_std_k) + (mu_k - mu) ** 2)
-                   / (2 * torch.exp(2 * ls)) - 0.5)
-        return per_dim.sum(-1).mean()
-
-    return torch.autograd.functional.hessian(kl, core.flat_params(policy))
-
-
 @pytest.mark.parametrize("activation, hidden", [("tanh", (6, 4)), ("relu", (5,))])
 def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation, hidden):
     # mu's Jacobian with diag(sigma^-2) on the mean network's parameters, 2 I on log sigma: the
@@ -92,7 +70,7 @@ def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation,
     with torch.no_grad():
         policy.log_std.copy_(torch.tensor([-0.7, 0.2, 0.9]))
     obs = torch.randn(40, 5, generator=gen, dtype=torch.float64)
-    h = _gaussian_kl_hessian(policy, obs)
+    h = explicit_kl_hessian(policy, obs)
     fvp = fast_cpo.fisher_vector_product_jacobian(policy, obs, damping=0.1)
     ref = core.fisher_product(policy, obs, 0.1)
     for _ in range(3):
@@ -166,11 +144,13 @@ def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
     assert float(ref[1].mean()) > 1e-3                               # a KL is measured
 
 
-def test_cpo_update_fast_matches_the_reference_in_every_case():
-    policy, obs, act, adv_rew, adv_cost, weight = _update_problem()
+def _compare_updates(policy, obs, act, adv_rew, adv_cost, weight, cs, rel, kl_rel):
+    """Run cpo_update with fast=True and fast=False from the same theta_k for each c; check the
+    steps agree to ``rel`` of the largest entry and the model KLs to ``kl_rel``; return the
+    cases seen."""
     theta_k = core.flat_params(policy)
     seen = set()
-    for c in (-5.0, -1e-3, 0.5, 50.0):            # trust region, dual (safe, unsafe), recovery
+    for c in cs:
         out = []
         for fast in (True, False):
             core.set_flat_params(policy, theta_k)
@@ -178,9 +158,16 @@ def test_cpo_update_fast_matches_the_reference_in_every_case():
             out.append((core.flat_params(policy) - theta_k, info))
         (x_fast, i_fast), (x_ref, i_ref) = out
         assert i_fast["case"] == i_ref["case"] and i_fast["ls_steps"] == i_ref["ls_steps"]
-        torch.testing.assert_close(x_fast, x_ref, rtol=1e-3, atol=1e-3 * float(x_ref.abs().max()))
-        assert i_fast["kl_model"] == pytest.approx(i_ref["kl_model"], rel=1e-4)
+        torch.testing.assert_close(x_fast, x_ref, rtol=rel, atol=rel * float(x_ref.abs().max()))
+        assert i_fast["kl_model"] == pytest.approx(i_ref["kl_model"], rel=kl_rel)
         seen.add(cpo.CASES[i_ref["case"]])
+    return seen
+
+
+def test_cpo_update_fast_matches_the_reference_in_every_case():
+    # c: trust region, dual (safe, unsafe), recovery; float32 (see the module docstring)
+    seen = _compare_updates(*_update_problem(), cs=(-5.0, -1e-3, 0.5, 50.0), rel=1e-3,
+                            kl_rel=1e-4)
     assert seen == {"trust_region", "dual_active", "recovery"}
 
 
@@ -191,21 +178,8 @@ def test_cpo_update_fast_matches_the_reference_with_a_gaussian_policy():
     # in float32 that leaves ~2e-3 of the step's largest entry, too loose to tell a wrong product).
     policy, *tensors = _update_problem("PointCircle-v0")
     assert isinstance(policy, core.GaussianPolicy)
-    policy = policy.double()
-    obs, act, adv_rew, adv_cost, weight = (x.double() for x in tensors)
-    theta_k = core.flat_params(policy)
-    seen = set()
-    for c in (-5.0, 0.5, 50.0):
-        out = []
-        for fast in (True, False):
-            core.set_flat_params(policy, theta_k)
-            info = cpo.cpo_update(policy, obs, act, adv_rew, adv_cost, weight, c, 0.05, fast=fast)
-            out.append((core.flat_params(policy) - theta_k, info))
-        (x_fast, i_fast), (x_ref, i_ref) = out
-        assert i_fast["case"] == i_ref["case"] and i_fast["ls_steps"] == i_ref["ls_steps"]
-        torch.testing.assert_close(x_fast, x_ref, rtol=1e-6, atol=1e-6 * float(x_ref.abs().max()))
-        assert i_fast["kl_model"] == pytest.approx(i_ref["kl_model"], rel=1e-6)
-        seen.add(cpo.CASES[i_ref["case"]])
+    seen = _compare_updates(policy.double(), *(x.double() for x in tensors),
+                            cs=(-5.0, 0.5, 50.0), rel=1e-6, kl_rel=1e-6)
     assert seen == {"trust_region", "dual_active", "recovery"}
 
 
