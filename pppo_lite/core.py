@@ -1341,7 +1341,14 @@ class GaussianPolicy(nn.Module):
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Return log pi(a|s) = -sum_j [(a_j - mu_j)^2 / (2 sigma_j^2) + log sigma_j + log(2 pi)/2],
         shape (B,)."""
-        mu, log_std = self.dist_params(obs)
+        return self.log_prob_given(self.dist_params(obs), act)
+
+    @staticmethod
+    def log_prob_given(params: tuple[torch.Tensor, torch.Tensor], act: torch.Tensor
+                       ) -> torch.Tensor:
+        """:meth:`log_prob` from ``params = dist_params(obs)`` already computed: a caller that
+        needs both the distribution and log pi(a|s) runs the mean network once."""
+        mu, log_std = params
         act = torch.as_tensor(act, dtype=mu.dtype).reshape(mu.shape)
         z = (act - mu) * torch.exp(-log_std)
         return -(0.5 * z.pow(2) + log_std + 0.5 * _LOG_2PI).sum(-1)
@@ -1359,8 +1366,14 @@ class GaussianPolicy(nn.Module):
         Gaussians: sum_j [log(sigma_j/sigma_old_j) + (sigma_old_j^2 + (mu_old_j - mu_j)^2)
         / (2 sigma_j^2) - 1/2].
         """
+        return self.kl_given(self.dist_params(obs), old_params)
+
+    @staticmethod
+    def kl_given(params: tuple[torch.Tensor, torch.Tensor],
+                 old_params: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """:meth:`kl` from ``params = dist_params(obs)`` already computed."""
         mu_old, log_std_old = (p.detach() for p in old_params)
-        mu, log_std = self.dist_params(obs)
+        mu, log_std = params
         var, var_old = torch.exp(2 * log_std), torch.exp(2 * log_std_old)
         return (log_std - log_std_old + (var_old + (mu_old - mu).pow(2)) / (2 * var) - 0.5).sum(-1)
 

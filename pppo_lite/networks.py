@@ -60,7 +60,11 @@ class PPPOAgent(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Return (V(s), V_C(s)), each (B,), on the shared features behind a stop-gradient
         (and the remaining time 1 - t/H, shape (B,), when the agent has a horizon)."""
-        feat = self.critic_features(obs, time_left)
+        return self.value_heads(self.critic_features(obs, time_left))
+
+    def value_heads(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (V(s), V_C(s)) from :meth:`critic_features`: fitting the heads leaves the
+        features unchanged, so a fit computes them once."""
         return self.v_head(feat).squeeze(-1), self.vc_head(feat).squeeze(-1)
 
     def critic_features(self, obs: torch.Tensor, time_left: torch.Tensor | None = None):
@@ -75,7 +79,7 @@ class PPPOAgent(nn.Module):
         (mu, log sigma)) from one forward pass."""
         if self.continuous:
             dist = self.policy.dist_params(obs)
-            return self.policy.log_prob(obs, act), dist
+            return self.policy.log_prob_given(dist, act), dist
         logp_all = self.policy.log_probs(obs)
         return logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1), logp_all
 

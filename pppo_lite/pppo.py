@@ -313,8 +313,9 @@ def fit_critics(agent: PPPOAgent, value_opt, data: BatchTensors, cfg: PPPOConfig
     """Take ``cfg.value_iters`` gradient steps on the squared errors of V (and of V_C with cost
     GAE); the shared layer stays put. Returns the last loss."""
     loss = torch.tensor(math.nan)
+    feat = agent.critic_features(data.obs, data.time_left)
     for _ in range(cfg.value_iters):
-        v, vc = agent.values(data.obs, data.time_left)
+        v, vc = agent.value_heads(feat)
         loss = ((v - data.ret) ** 2).mean()
         if cfg.cost_adv == "gae":
             loss = loss + ((vc - data.cost_ret) ** 2).mean()

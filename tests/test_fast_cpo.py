@@ -125,21 +125,40 @@ def _update_problem(env_id="CartPoleLeft-v0"):
     return policy, obs, act, adv_rew, adv_cost, torch.full((len(act),), 1 / 20)
 
 
-def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit():
-    policy, obs, act, *_ = _update_problem()
-    fast, ref = fast_cpo.dist_and_logp(policy, obs, act), core.dist_and_logp(policy, obs, act)
-    assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
+def _forward_counter(policy):
+    """A list that grows by one each time the policy's network runs forward."""
+    calls = []
+    net = policy.mean_net if isinstance(policy, core.GaussianPolicy) else policy.logits_net
+    net.register_forward_hook(lambda *_: calls.append(1))
+    return calls
+
+
+def _same(a, b):
+    return all(torch.equal(x, y) for x, y in zip(a, b)) if isinstance(a, tuple) \
+        else torch.equal(a, b)
+
+
+@pytest.mark.parametrize("env_id", ["CartPoleLeft-v0", "pppo_lite/PointCircle-v0"])
+def test_fast_log_probabilities_and_kl_are_the_reference_bit_for_bit(env_id):
+    policy, obs, act, *_ = _update_problem(env_id)
+    calls = _forward_counter(policy)
+    fast = fast_cpo.dist_and_logp(policy, obs, act)
+    assert len(calls) == 1                                           # one forward pass
+    ref = core.dist_and_logp(policy, obs, act)
+    assert _same(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
     params = list(policy.parameters())                               # and so are their gradients
     for a, b in zip(torch.autograd.grad(fast[1].sum(), params),
                     torch.autograd.grad(ref[1].sum(), params)):
         assert torch.equal(a, b)
-    dist_k = ref[0].detach()
+    dist_k = core.detach_dist(ref[0])
     theta = core.flat_params(policy)
     noise = torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
     core.set_flat_params(policy, theta + 0.3 * noise)                # a step away from pi_k
     with torch.no_grad():
-        fast, ref = fast_cpo.logp_and_kl(policy, obs, act, dist_k), core.logp_and_kl(
-            policy, obs, act, dist_k)
+        calls.clear()
+        fast = fast_cpo.logp_and_kl(policy, obs, act, dist_k)
+        assert len(calls) == 1
+        ref = core.logp_and_kl(policy, obs, act, dist_k)
     assert torch.equal(fast[0], ref[0]) and torch.equal(fast[1], ref[1])
     assert float(ref[1].mean()) > 1e-3                               # a KL is measured
 

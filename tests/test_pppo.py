@@ -458,8 +458,12 @@ def test_box_agent_is_a_gaussian_head_on_the_shared_layer():
     assert torch.equal(agent.policy.log_std.detach(), torch.full((2,), -0.5))
     obs = torch.zeros(4, obs_dim)
     act = torch.ones(4, 2)
+    calls = []
+    agent.policy.mean_net.register_forward_hook(lambda *_: calls.append(1))
     logp, dist = agent.log_prob_and_dist(obs, act)
-    torch.testing.assert_close(logp, agent.policy.log_prob(obs, act))
+    assert len(calls) == 1                                           # one forward pass
+    assert torch.equal(logp, agent.policy.log_prob(obs, act))
+    assert all(torch.equal(a, b) for a, b in zip(dist, agent.policy.dist_params(obs)))
     with pytest.raises(TypeError, match="Discrete and 1-d Box"):
         pppo.make_agent(type("E", (), {"single_observation_space": env.single_observation_space,
                                        "single_action_space": gymnasium.spaces.MultiBinary(3)})(),

@@ -178,8 +178,11 @@ def fisher_product(policy: nn.Module, obs: torch.Tensor, damping: float = 0.0
 
 
 def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
-    """Drop-in for :func:`pppo_lite.core.dist_and_logp`: for a categorical policy, log pi(.|s) and
-    log pi(a|s) from one forward pass, bit for bit the reference's; the reference otherwise."""
+    """Drop-in for :func:`pppo_lite.core.dist_and_logp`: the distribution (log pi(.|s), or
+    (mu, log sigma)) and log pi(a|s) from one forward pass, bit for bit the reference's."""
+    if isinstance(policy, core.GaussianPolicy):
+        dist = policy.dist_params(obs)
+        return dist, policy.log_prob_given(dist, act)
     if not isinstance(policy, core.CategoricalPolicy):
         return core.dist_and_logp(policy, obs, act)
     logp_all = policy.log_probs(obs)
@@ -188,9 +191,11 @@ def dist_and_logp(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor):
 
 def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop-in for :func:`pppo_lite.core.logp_and_kl`: for a categorical policy, log pi(a|s) and the
-    KL from one forward pass (the line search measures every candidate step), bit for bit the
-    reference's; the reference otherwise."""
+    """Drop-in for :func:`pppo_lite.core.logp_and_kl`: log pi(a|s) and the KL from one forward
+    pass (the line search measures every candidate step), bit for bit the reference's."""
+    if isinstance(policy, core.GaussianPolicy):
+        dist = policy.dist_params(obs)
+        return policy.log_prob_given(dist, act), policy.kl_given(dist, dist_k)
     if not isinstance(policy, core.CategoricalPolicy):
         return core.logp_and_kl(policy, obs, act, dist_k)
     logp_all = policy.log_probs(obs)
