@@ -894,17 +894,24 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     work), every other run alone. An agent whose runs are batched only in part
     (:data:`~pppo_lite.fast.seeds.STEP_BATCHED_ALGOS`: sDQN's Q steps, not its env steps) gains
     less from a larger group than from the workers sharing its seeds: its groups are split
-    over the workers too. Tasks keep the order of their first run."""
+    over the workers too. So are every configuration's when there are few configurations and
+    they do not deal out evenly (Figure 3's three agents on two workers): whole groups would
+    leave a worker idle for up to a group's length at the end. Tasks keep the order of their
+    first run."""
     workers = max(workers, 1)
     size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / workers)))
     per_config = collections.Counter(spec.group_id for spec in todo)
+    episode_configs = {spec.group_id for spec in todo if size > 1
+                       and spec.algo not in fast_seeds.STEP_BATCHED_ALGOS
+                       and fast_seeds.batchable(spec)}
+    split_all = len(episode_configs) % workers != 0 and len(episode_configs) < 4 * workers
     tasks: list[list[RunSpec]] = []
     open_task: dict[str, list[RunSpec]] = {}
     for spec in todo:
         if size == 1 or not fast_seeds.batchable(spec):
             tasks.append([spec])
             continue
-        cap = size if spec.algo not in fast_seeds.STEP_BATCHED_ALGOS \
+        cap = size if spec.algo not in fast_seeds.STEP_BATCHED_ALGOS and not split_all \
             else min(size, math.ceil(per_config[spec.group_id] / workers))
         task = open_task.get(spec.group_id)
         if task is None or len(task) >= cap:

@@ -126,6 +126,11 @@ def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     sdqn = ex.plan("sdqn", range(5))        # its groups are split over the workers as well
     assert [len(t) for t in ex.batch_groups(sdqn + ten, 2)] == [3, 2, 5, 5]
     assert [len(t) for t in ex.batch_groups(sdqn + ten, 1)] == [5, 5, 5]
+    fifteen = ten + ex.plan("cpo", range(5), iterations=3)   # 3 groups do not deal out to 2
+    assert [len(t) for t in ex.batch_groups(fifteen, 2)] == [3, 2, 3, 2, 3, 2]
+    assert [len(t) for t in ex.batch_groups(fifteen, 3)] == [5, 5, 5]
+    twenty = fifteen + ex.plan("lagrangian", range(5), iterations=3)         # 4 groups do
+    assert [len(t) for t in ex.batch_groups(twenty, 2)] == [5, 5, 5, 5]
     mixed = ex.plan("ppo", [0, 1], iterations=3) + ex.plan("cpo", [0, 1], iterations=3) \
         + ex.plan("sdqn", [0])
     tasks = ex.batch_groups(mixed, 1)
