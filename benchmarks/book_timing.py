@@ -8,7 +8,8 @@ book in at most 15 minutes on a 2-core laptop-class machine.
     python benchmarks/book_timing.py --budget test   # the short budget the tests run
 
 It builds the book exactly as ``python -m pppo_lite book`` does, into a fresh temporary folder
-(so nothing is taken from a cache and the repository's ``build/`` is left alone), then prints
+with the chapters' saved runs in it too (``PPPO_LITE_RUNS``, :func:`pppo_lite.core.runs_dir`), so
+nothing is taken from a cache or a saved run and the repository's ``build/`` is left alone; then prints
 each chapter's execution time against the goal. Timings taken while another heavy job runs are
 worthless: run it under ``flock /tmp/pppo_heavy.lock``.
 """
@@ -16,12 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from pppo_lite import book
+from pppo_lite import book, core
 
 CHAPTER_GOAL_S = 180.0
 BOOK_GOAL_S = 900.0
@@ -35,6 +37,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="book_timing_") as tmp:
         out, figs = Path(tmp) / "book", Path(tmp) / "figures"
+        os.environ[core.RUNS_ENV] = str(Path(tmp) / "runs")     # the kernels inherit it
         t0 = time.perf_counter()
         rc = book.build_book(args.notebooks, out, figs, only=args.only, budget=args.budget,
                              rerun=True)

@@ -5,7 +5,8 @@ from the execution cache when its code is unchanged) and build the book as a sta
 ``build/book/`` (Jupyter Book), the figures as PNG under ``build/figures/``.
 
 ``train ALGO --env ID --seeds 0 1 2``: train a registered algorithm for several seeds in parallel
-worker processes, save each run (History, config, metrics) under ``build/runs/ALGO`` and print the
+worker processes, save each run (History, config, metrics) under ``build/runs/ALGO`` of the project
+(``$PPPO_LITE_RUNS/ALGO`` if that is set, :func:`pppo_lite.core.runs_dir`) and print the
 report's metrics and the honest ones (:mod:`pppo_lite.experiment`).
 
 ``sweep GRID_FILE``: run a hyperparameter grid (TOML or JSON, format in
@@ -73,7 +74,7 @@ def _run_specs(args, specs, out, desc):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pppo_lite import experiment as ex
+    from pppo_lite import core, experiment as ex
     overrides = _parse_sets(args.set)
     if args.iterations is not None:
         if not ex.counts_iterations(args.algo):
@@ -84,7 +85,7 @@ def _train(args: argparse.Namespace) -> int:
     if env is None and "env_id" not in overrides:
         env = DEFAULT_ENV
     specs = ex.plan(args.algo, args.seeds, env, **overrides)
-    out = args.out or os.path.join("build", "runs", args.algo)
+    out = args.out or str(core.runs_dir(args.algo))
     results = _run_specs(args, specs, out, f"train {args.algo}")
     _print_summary(results)
     print(f"saved {len(results)} runs in {out}")
@@ -125,7 +126,7 @@ def _save(fig, name: str, folder: str | None):
 
 
 def _cpo_figure(args: argparse.Namespace) -> int:
-    from pppo_lite import cmdp, experiment as ex, plots
+    from pppo_lite import cmdp, core, experiment as ex, plots
     task = args.number
     for flag, value in (("--from-sweep", args.from_sweep), ("--env", args.env)):
         if value:
@@ -133,7 +134,7 @@ def _cpo_figure(args: argparse.Namespace) -> int:
                                      "are fixed")
     specs = ex.cpo_paper_specs(task, args.agents or ex.CPO_PAPER_AGENTS, args.seeds,
                                args.iterations or ex.CPO_PAPER_ITERATIONS, args.batch_steps)
-    results = _run_specs(args, specs, args.results or os.path.join("build", "runs", task), task)
+    results = _run_specs(args, specs, args.results or core.runs_dir(task), task)
     env_id = ex.CPO_PAPER_TASKS[task]
     title = env_id.split("/")[-1].replace("-v0", "")
     fig = plots.draw_cpo_panels(results, cmdp.spec_of(env_id).cost_limit, title)
@@ -144,7 +145,7 @@ def _cpo_figure(args: argparse.Namespace) -> int:
 
 
 def _figure(args: argparse.Namespace) -> int:
-    from pppo_lite import experiment as ex
+    from pppo_lite import core, experiment as ex
     import matplotlib
     matplotlib.use("Agg")
     if args.number != "3":
@@ -165,7 +166,7 @@ def _figure(args: argparse.Namespace) -> int:
                 params[algo] = best
     specs = ex.figure3_specs(args.agents or ["cpo", "pppo", "random"], args.seeds,
                              args.iterations or 5000, params, args.env)
-    results = _run_specs(args, specs, args.results or os.path.join("build", "runs", "figure3"),
+    results = _run_specs(args, specs, args.results or core.runs_dir("figure3"),
                          "figure 3")
     path = _save(ex.draw_figure3(results), "fig3_comparison", args.figures)
     _print_summary(results)
@@ -225,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="training iterations (the config's iterations field)")
     train.add_argument("--set", nargs="*", metavar="KEY=VALUE",
                        help="config fields, e.g. --set delta=0.05 hidden_sizes=[10]")
-    train.add_argument("--out", default=None, help="results folder (default: build/runs/ALGO)")
+    train.add_argument("--out", default=None, help="results folder (default: build/runs/ALGO in the project, or $PPPO_LITE_RUNS/ALGO)")
     _add_run_options(train)
     train.set_defaults(func=_train)
 
@@ -272,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     figure.add_argument("--env", default=None, help="figure 3: the task (default CartPoleLeft-v0)")
     figure.add_argument("--results", default=None,
                         help="results folder (default: build/runs/figure3, build/runs/cpo-circle "
-                             "or build/runs/cpo-gather)")
+                             "or build/runs/cpo-gather in the project, or those names under "
+                             "$PPPO_LITE_RUNS)")
     figure.add_argument("--figures", default=None,
                         help="where the PNG goes (default: $PPPO_LITE_FIGURES or build/figures)")
     figure.add_argument("--from-sweep", default=None, metavar="DIR",

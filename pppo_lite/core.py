@@ -121,14 +121,15 @@ __all__ = [
     "Batch", "collect_episodes", "EpisodeSteps", "episode_batch", "PolicyActor",
     "StepCollector",
     "discounted_cumsum", "reward_to_go", "gae", "explained_variance", "minibatches", "ValueCritics",
-    "History", "budget", "progress_bar", "BUDGET_ENV", "FIGURES_ENV", "PROGRESS_ENV",
-    "figures_dir", "repo_root",
+    "History", "budget", "progress_bar", "BUDGET_ENV", "FIGURES_ENV", "RUNS_ENV", "PROGRESS_ENV",
+    "figures_dir", "runs_dir", "repo_root",
     "check_finite", "check_positive", "check_gamma", "check_unit_interval", "atomic_write_text",
     "check_vector_env", "temp_name", "stale_temp_files",
 ]
 
 BUDGET_ENV = "PPPO_LITE_BUDGET"
 FIGURES_ENV = "PPPO_LITE_FIGURES"
+RUNS_ENV = "PPPO_LITE_RUNS"
 PROGRESS_ENV = "PPPO_LITE_PROGRESS"
 
 
@@ -1287,6 +1288,17 @@ def repo_root(start: str | os.PathLike | None = None) -> Path:
         if (p / "pyproject.toml").exists() and (p / "notebooks").is_dir():
             return p
     return here
+
+
+def runs_dir(name: str) -> Path:
+    """Return the folder the saved runs called ``name`` go to (a chapter's, or a figure
+    command's): ``$PPPO_LITE_RUNS/name`` if that is set, else ``build/runs/name`` in the
+    repository. The book reuses and resumes the runs found there; a timing that must start from
+    nothing (``benchmarks/book_timing.py``) points ``PPPO_LITE_RUNS`` at an empty folder."""
+    if not isinstance(name, str) or not name or Path(name).name != name:
+        raise ValueError(f"runs_dir takes a folder name, got {name!r}")
+    env = os.environ.get(RUNS_ENV)
+    return (Path(env) if env else repo_root() / "build" / "runs") / name
 
 
 def figures_dir() -> Path:

@@ -3,6 +3,8 @@ import copy
 import json
 import math
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -272,6 +274,33 @@ def test_budget_reads_the_environment(monkeypatch):
     monkeypatch.setenv(core.BUDGET_ENV, "fast")
     with pytest.raises(ValueError, match="PPPO_LITE_BUDGET"):
         budget(1, 2)
+
+
+def test_runs_dir_is_the_projects_build_runs_unless_the_environment_names_one(monkeypatch,
+                                                                               tmp_path):
+    monkeypatch.delenv(core.RUNS_ENV, raising=False)
+    project = tmp_path / "project"
+    (project / "notebooks").mkdir(parents=True)
+    (project / "pyproject.toml").write_text("")
+    monkeypatch.chdir(project / "notebooks")              # where the book runs a chapter
+    assert core.runs_dir("06_pppo") == project.resolve() / "build" / "runs" / "06_pppo"
+    monkeypatch.setenv(core.RUNS_ENV, str(tmp_path / "elsewhere"))
+    assert core.runs_dir("06_pppo") == tmp_path / "elsewhere" / "06_pppo"
+    for bad in ("", "a/b", None):
+        with pytest.raises(ValueError, match="folder name"):
+            core.runs_dir(bad)
+
+
+def test_chapters_and_commands_find_saved_runs_through_runs_dir():
+    """A chapter or command that builds its own build/runs path would escape PPPO_LITE_RUNS, and
+    book_timing.py would time saved runs instead of training."""
+    root = core.repo_root(Path(__file__).parent)
+    sources = [*root.glob("notebooks/**/*.ipynb"), root / "pppo_lite" / "cli.py"]
+    offenders = [p.name for p in sources
+                 if re.search(r'"runs\\?"|\(\s*"build",\s*"runs"', p.read_text())]
+    assert offenders == []
+    uses = [p.name for p in sources if "runs_dir(" in p.read_text()]
+    assert {"06_pppo.ipynb", "08_comparison.ipynb", "09_benchmarks.ipynb", "cli.py"} <= set(uses)
 
 
 def test_tests_never_write_the_books_figures():
