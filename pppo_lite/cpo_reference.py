@@ -101,7 +101,7 @@ def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     """Return the explicit Hessian of theta -> mean_s KL(pi_k(.|s) || pi_theta(.|s)) at theta_k,
     the current parameters of a categorical ``policy`` (its ``logits_net``) or a
     :class:`pppo_lite.core.GaussianPolicy` (its ``mean_net`` and ``log_std``), by
-    ``torch.autograd.functional.hessian`` of the KL written out here in closed form: the Fisher
+    ``torch.autograd.functional.hessian`` of the KL as a function of the flat parameters: the Fisher
     matrix that :func:`pppo_lite.core.fisher_product` and its fast drop-in apply without forming
     it. Cost O(n_params^2); for checks on small nets and for the cvxpy comparison."""
     gaussian = isinstance(policy, GaussianPolicy)
@@ -122,10 +122,9 @@ def explicit_kl_hessian(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
         out = torch.func.functional_call(
             net, {n.removeprefix(prefix): t for n, t in tensors.items() if n.startswith(prefix)},
             (obs,))
-        if gaussian:
-            ls = tensors["log_std"]
-            return (ls - log_std_k + (torch.exp(2 * log_std_k) + (mu_k - out) ** 2)
-                    / (2 * torch.exp(2 * ls)) - 0.5).sum(-1).mean()
+        if gaussian:         # the closed-form KL, held to torch.distributions in test_envs.py
+            params = (out, tensors["log_std"].expand_as(out))
+            return GaussianPolicy.kl_given(params, (mu_k, log_std_k)).mean()
         logp = torch.log_softmax(out, dim=-1)
         return (logp_k.exp() * (logp_k - logp)).sum(-1).mean()
 
