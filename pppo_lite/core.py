@@ -987,14 +987,14 @@ def flat_vectors(names: str, *vals):
     return vals
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
+def adam(params, lr: float, eps: float = 1e-8) -> torch.optim.Adam:
     """Return Adam over ``params``, with the fused kernel (one call for every tensor) where this
     torch build has it on the CPU; the updates are the same to float rounding."""
     params = list(params)
     try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
     except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr)
+        return torch.optim.Adam(params, lr=lr, eps=eps)
 
 
 def entropy(dist, continuous: bool) -> torch.Tensor:

@@ -45,6 +45,8 @@ N(mu_theta(s), diag(sigma^2)) with a learned state-independent log sigma (CleanR
 
 API: :class:`PPOConfig`, :func:`train`, and the pure pieces :func:`clip_surrogate`,
 :func:`value_loss`, :func:`normalize`, :func:`ppo_update`, :func:`advantages`.
+``PPOConfig.fast`` has :func:`train` take :mod:`pppo_lite.fast.ppo`'s drop-in for
+:func:`ppo_update` (numpy gradients, the same steps to float rounding) where it applies.
 
 References: Schulman et al. (2017), "Proximal Policy Optimization Algorithms", arXiv:1707.06347;
 Schulman et al. (2016), "High-Dimensional Continuous Control Using GAE", arXiv:1506.02438.
@@ -62,6 +64,7 @@ import torch
 from torch import nn
 
 from pppo_lite import cmdp, core
+from pppo_lite.fast import ppo as fast_ppo
 
 __all__ = ["PPOConfig", "ActorCritic", "clip_surrogate", "value_loss",
            "normalize", "advantages", "update_data", "ppo_update", "train"]
@@ -191,6 +194,8 @@ class PPOConfig:
     """Hidden layer widths of the actor and of the critic (each its own MLP)."""
     activation: str = "tanh"
     """Hidden activation: "tanh", "relu", "sigmoid" (the report's) or "identity"."""
+    fast: bool = True
+    """Take :mod:`pppo_lite.fast.ppo`'s update where it applies (same steps, float32 rounding)."""
 
     def __post_init__(self):
         core.check_fields(self, counts=("num_envs", "n_steps", "iterations", "epochs",
@@ -207,6 +212,8 @@ class PPOConfig:
             raise ValueError(f"hidden_sizes must be a tuple of positive integers, got "
                              f"{self.hidden_sizes!r}")
         core.check_choice("activation", self.activation, ("tanh", "relu", "sigmoid", "identity"))
+        if not isinstance(self.fast, bool):
+            raise ValueError(f"fast must be True or False, got {self.fast!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -368,8 +375,9 @@ def train(cfg: PPOConfig, env=None, *, progress: bool = False,
     core.is_discrete(space)              # Discrete or 1-d Box, else a TypeError naming the space
     obs_dim = int(np.prod(env.single_observation_space.shape))
     agent = ActorCritic(obs_dim, space, cfg.hidden_sizes, cfg.activation, gen)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
+    optimizer = core.adam(agent.parameters(), cfg.lr, eps=1e-5)
     collector = core.StepCollector(env, rng)
+    update = fast_ppo.ppo_update if cfg.fast and fast_ppo.supports(agent, cfg) else ppo_update
     cost_limit = float(cmdp.constraint_attr(env, "cost_limit", math.inf))
 
     def act_fn(obs):
@@ -382,7 +390,7 @@ def train(cfg: PPOConfig, env=None, *, progress: bool = False,
     for it in core.iterate(cfg.iterations, progress, "PPO"):
         batch = collector.collect(act_fn, cfg.n_steps)
         data = update_data(agent, batch, cfg)
-        stats = ppo_update(agent, optimizer, data, cfg, gen, it)
+        stats = update(agent, optimizer, data, cfg, gen, it)
         episodes += len(batch.ep_return)
         hist.log(iteration=it, env_steps=collector.total_steps, episodes=episodes,
                  **core.episode_metrics(batch, cost_limit), wall_time=watch(), **stats)

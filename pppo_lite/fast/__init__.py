@@ -13,6 +13,8 @@ most of those calls.
 
 * :mod:`pppo_lite.fast.nets`: numpy forward and backward passes of sigmoid/tanh MLPs, and a
   two-action sampler (drop-ins for ``net(obs)``, autograd, and :func:`core.sample_categorical`).
+* :mod:`pppo_lite.fast.ppo`: PPO's minibatch update with numpy gradients (a drop-in for
+  :func:`pppo_lite.ppo.ppo_update`: the same minibatches, clip and optimizer).
 * :mod:`pppo_lite.fast.pppo`: PPPO's PPO-clip steps, g_C, step KL and value fit by those
   passes, the KL projection's Fisher-vector products as a forward-mode and a backward pass, and
   GAE over whole episodes as one matrix product.
