@@ -58,11 +58,13 @@ def solved(returns, criterion: str) -> bool:
 # those of chapter 03. Each candidate is a set of PPOConfig fields over those defaults, all run
 # on the tuning seeds 0-4 only with
 #   flock /tmp/pppo_heavy.lock python benchmarks/ppo_vs_sb3.py --seeds 0 1 2 3 4 \
-#       --criterion strict --sb3 --ours <names in CANDIDATES>
-# against the best SB3's medians on the same seeds (benchmarks/NOTES_ppo_sb3.md has the table).
-# The rule, fixed before the candidates ran: the fewest median env steps among those within the
-# wall-time goal; none was, so the smallest max(wall ratio / 0.25, step ratio / 0.8), i.e. the
-# one nearest to meeting both goals. The default seeds, 100-104, were never used to choose it.
+#       --criterion strict --ours <names in CANDIDATES>
+# against the best SB3's medians in the same command (benchmarks/NOTES_ppo_sb3.md has the
+# tables). The rule, fixed before the first candidates ran: the fewest median env steps among
+# those within the wall-time goal; if none is, the smallest max(wall ratio / 0.25, step ratio /
+# 0.8), i.e. the one nearest to meeting both goals. With the fast layer's update
+# (pppo_lite.fast.ppo) six candidates are within the wall goal and zoo-gae has the fewest
+# steps, in both rounds of the notes. The default seeds, 100-104, were never used to choose it.
 CANDIDATES: dict[str, dict] = {
     "defaults": {},                                             # 4 x 128, 10 epochs of 256
     "zoo-gae": dict(gamma=0.98, gae_lambda=0.8),                # zoo's advantage estimator
@@ -74,8 +76,9 @@ CANDIDATES: dict[str, dict] = {
     "16x32": dict(num_envs=16, n_steps=32, epochs=4, minibatch_size=512),
     "lr-1e-3": dict(lr=1e-3),                                   # the report's PPPO step size
     "target-kl": dict(target_kl=0.02),                          # fewer steps once pi settles
+    "8x64-zoo-gae": dict(num_envs=8, n_steps=64, gamma=0.98, gae_lambda=0.8),  # second round
 }
-OURS_NAME = "4-epochs"
+OURS_NAME = "zoo-gae"
 OURS = CANDIDATES[OURS_NAME]
 
 

@@ -758,7 +758,8 @@ def _zero_cost(obs, act, next_obs, info):
 def make_vec_any(env_id: str, num_envs: int) -> ConstrainedVectorEnv:
     """Return :func:`make_vec` for a registered CMDP id, and for any other Gymnasium id with a
     vector entry point (e.g. ``"CartPole-v1"``) its vector env decorated with a zero cost,
-    C_max = 0 and gamma = 1, so that an unsafe agent's benchmark runs on the plain task."""
+    C_max = 0 and gamma = 1, so that an unsafe agent's benchmark runs on the plain task. A
+    Gymnasium CartPole (e.g. ``"CartPole-v1"``) gets :class:`LeanCartPoleVectorEnv`'s step."""
     try:
         spec_of(env_id)
     except KeyError:
@@ -769,6 +770,8 @@ def make_vec_any(env_id: str, num_envs: int) -> ConstrainedVectorEnv:
             warnings.simplefilter("ignore", DeprecationWarning)
             base = gymnasium.make_vec(env_id, num_envs=num_envs,
                                       vectorization_mode="vector_entry_point")
+        if type(base) is CartPoleVectorEnv:
+            base.__class__ = LeanCartPoleVectorEnv   # same states, a leaner step
         return ConstrainedVectorEnv(base, _zero_cost, cost_limit=0.0, gamma=1.0)
     return make_vec(env_id, num_envs)
 

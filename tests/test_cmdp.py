@@ -232,13 +232,18 @@ def test_unknown_id_lists_known_ones():
 
 
 @pytest.mark.parametrize("num_envs", [5, 40])   # the scalar loop and the numpy path
-def test_lean_cartpole_is_gymnasiums_cartpole_bit_for_bit(num_envs):
+@pytest.mark.parametrize("base_id,ours", [
+    ("CartPole-v0", lambda n: pppo_lite.make_vec("CartPoleLeft-v0", n)),   # the report's tasks
+    ("CartPole-v1", lambda n: cmdp.make_vec_any("CartPole-v1", n)),        # the plain task
+])
+def test_lean_cartpole_is_gymnasiums_cartpole_bit_for_bit(num_envs, base_id, ours):
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        ref = gymnasium.make_vec("CartPole-v0", num_envs=num_envs,
+        ref = gymnasium.make_vec(base_id, num_envs=num_envs,
                                  vectorization_mode="vector_entry_point")
-    env = pppo_lite.make_vec("CartPoleLeft-v0", num_envs)
+    env = ours(num_envs)
+    assert env.env.max_episode_steps == ref.max_episode_steps
     assert isinstance(env.env, cmdp.LeanCartPoleVectorEnv)
     o_ref, _ = ref.reset(seed=11)
     o, _ = env.reset(seed=11)
