@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from pppo_lite import core
+from pppo_lite.fast.nets import ACTIVATION_GRADS
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
            "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
@@ -206,10 +207,10 @@ def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
 # --------------------------------------------------------------------------------------------
 # Both critics in one batched pass, with the gradient and Adam written out
 # --------------------------------------------------------------------------------------------
-_ACT_GRAD = {"tanh": (torch.tanh, _ACTIVATION_GRADS[nn.Tanh]),
-             "sigmoid": (torch.sigmoid, _ACTIVATION_GRADS[nn.Sigmoid]),
-             "relu": (torch.relu, _ACTIVATION_GRADS[nn.ReLU])}
-"""Hidden activations of the critics and their derivatives written in terms of the output h."""
+_ACT_GRAD = {"tanh": (torch.tanh, nn.Tanh), "sigmoid": (torch.sigmoid, nn.Sigmoid),
+             "relu": (torch.relu, nn.ReLU)}
+"""Hidden activations of the critics: torch's function, and the module whose numpy forward and
+derivative (in terms of the output h) :data:`pppo_lite.fast.nets.ACTIVATION_GRADS` holds."""
 
 
 class StackedCritics:
@@ -221,11 +222,12 @@ class StackedCritics:
     are stacked along a leading axis of size K, so one batched matrix product evaluates both,
     and :meth:`fit` runs Adam (Kingma and Ba 2015, torch's update rule) on the stacked
     parameters with the gradient of the mean squared error written out by hand (backpropagation
-    through the MLP, checked against autograd in ``tests/test_fast_cpo.py``). For networks this
-    small the time of a fit is per-operation overhead, not arithmetic: doing both critics in one
-    pass, without building an autograd graph, makes a fit several times cheaper than two
-    ``torch.optim.Adam`` loops, with the same mathematics (each critic's loss and Adam state
-    only involve its own slice of the stack).
+    through the MLP, checked against autograd in ``tests/test_fast_cpo.py``), all in numpy on
+    views of one parameter vector. For networks this small the time of a fit is per-operation
+    overhead, not arithmetic: both critics in one pass, without an autograd graph and with
+    numpy's cheaper calls, make a fit several times cheaper than two ``torch.optim.Adam`` loops,
+    with the same mathematics (each critic's loss and Adam state only involve its own slice of
+    the stack).
 
     Returns on CartPole reach 100-200, far from what a freshly initialised network outputs;
     before each fit ``loc`` and ``scale`` are set to the targets' mean and standard deviation
@@ -245,64 +247,99 @@ class StackedCritics:
         for i in range(len(linears[0])):
             pieces.append(torch.stack([lins[i].weight.detach().T for lins in linears]))
             pieces.append(torch.stack([lins[i].bias.detach().unsqueeze(0) for lins in linears]))
-        shapes = [p.shape for p in pieces]
+        self._shapes = [tuple(p.shape) for p in pieces]
         self.flat = torch.cat([p.reshape(-1) for p in pieces])   # every parameter, one vector
         self.grad = torch.zeros_like(self.flat)
-        sizes = [p.numel() for p in pieces]
-        self.params = [t.view(s) for t, s in zip(self.flat.split(sizes), shapes)]
-        self.grads = [t.view(s) for t, s in zip(self.grad.split(sizes), shapes)]
-        self.act, self.act_grad = _ACT_GRAD[activation]
+        self.exp_avg = torch.zeros_like(self.flat)
+        self.exp_avg_sq = torch.zeros_like(self.flat)
+        self.activation = activation
+        self.act = _ACT_GRAD[activation][0]
         self.loc = torch.zeros(n_critics, 1)
         self.scale = torch.ones(n_critics, 1)
         self.n_critics = n_critics
         self.lr, self.betas, self.eps = float(lr), tuple(float(x) for x in betas), float(eps)
-        self.exp_avg = torch.zeros_like(self.flat)
-        self.exp_avg_sq = torch.zeros_like(self.flat)
         self.steps = 0
+        self._views()
 
-    def _forward(self, obs: torch.Tensor) -> list[torch.Tensor]:
+    def _views(self) -> None:
+        """Per-layer views of the parameter and gradient vectors, as torch tensors (``params``,
+        ``grads``) and as numpy arrays on the same memory (what the passes below compute on)."""
+        sizes = [math.prod(s) for s in self._shapes]
+        self.params = [t.view(s) for t, s in zip(self.flat.split(sizes), self._shapes)]
+        self.grads = [t.view(s) for t, s in zip(self.grad.split(sizes), self._shapes)]
+        self._p = [t.numpy() for t in self.params]
+        self._g = [t.numpy() for t in self.grads]
+        self._flat, self._grad = self.flat.numpy(), self.grad.numpy()
+        self._m, self._v = self.exp_avg.numpy(), self.exp_avg_sq.numpy()
+        self._buf = np.empty_like(self._flat)
+        self._np_act, self._np_act_grad = ACTIVATION_GRADS[_ACT_GRAD[self.activation][1]]
+
+    def __getstate__(self) -> dict:         # numpy views do not survive a copy: rebuild them
+        return {k: v for k, v in self.__dict__.items() if k not in _VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._views()
+
+    def _forward(self, obs: np.ndarray) -> list[np.ndarray]:
         """Activations of every layer, the input first: (K, B, width); the last is (K, B, 1)."""
-        out = [obs.unsqueeze(0).expand(self.n_critics, -1, -1)]
-        n_layers = len(self.params) // 2
+        x = np.asarray(obs, dtype=np.float32)
+        out = [np.broadcast_to(x, (self.n_critics, *x.shape))]
+        n_layers = len(self._p) // 2
         for i in range(n_layers):
-            z = torch.baddbmm(self.params[2 * i + 1], out[-1], self.params[2 * i])
-            out.append(self.act(z) if i < n_layers - 1 else z)
+            z = np.matmul(out[-1], self._p[2 * i])
+            z += self._p[2 * i + 1]
+            out.append(self._np_act(z) if i < n_layers - 1 else z)
         return out
 
-    def net(self, obs: torch.Tensor) -> torch.Tensor:
+    def net(self, obs) -> torch.Tensor:
         """The standardised outputs net_k(s), shape (K, B)."""
-        return self._forward(obs)[-1].squeeze(-1)
+        return torch.from_numpy(self._forward(_numpy(obs))[-1][..., 0])
 
-    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+    def __call__(self, obs) -> torch.Tensor:
         """V_k(s) for a (B, obs_dim) tensor, shape (K, B)."""
-        with torch.no_grad():
-            return self.loc + self.scale * self.net(obs)
+        return self.loc + self.scale * self.net(obs)
 
-    def loss_and_grad(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def loss_and_grad(self, obs, z) -> torch.Tensor:
         """Return the K mean squared errors mean_i (net_k(s_i) - z_ki)^2, shape (K,), and leave
         their gradients (each with respect to its own critic's parameters) in ``self.grad``."""
-        acts = self._forward(obs)
-        err = acts[-1].squeeze(-1) - z                                    # (K, B)
-        delta = (2.0 / err.shape[1]) * err.unsqueeze(-1)                  # d loss / d output
-        for i in range(len(self.params) // 2 - 1, -1, -1):
-            torch.bmm(acts[i].transpose(1, 2), delta, out=self.grads[2 * i])   # dL/dW
-            torch.sum(delta, dim=1, keepdim=True, out=self.grads[2 * i + 1])   # dL/db
+        acts = self._forward(_numpy(obs))
+        err = acts[-1][..., 0] - _numpy(z)                                # (K, B)
+        delta = (2.0 / err.shape[1]) * err[..., None]                     # d loss / d output
+        ones = np.ones((1, err.shape[1]), dtype=np.float32)    # ones @ delta: the column sums
+        for i in range(len(self._p) // 2 - 1, -1, -1):
+            np.matmul(acts[i].transpose(0, 2, 1), delta, out=self._g[2 * i])   # dL/dW
+            np.matmul(ones, delta, out=self._g[2 * i + 1])                     # dL/db
             if i > 0:
-                delta = torch.bmm(delta, self.params[2 * i].transpose(1, 2)) \
-                    * self.act_grad(acts[i])
-        return err.pow(2).mean(-1)
+                w_t = self._p[2 * i].transpose(0, 2, 1)
+                # a layer of one output: delta W^T is an outer product, which numpy's matmul
+                # takes by a slow path; the broadcast product is the same numbers
+                delta = delta * w_t if w_t.shape[1] == 1 else np.matmul(delta, w_t)
+                delta *= self._np_act_grad(acts[i])
+        return torch.from_numpy(np.mean(err * err, axis=-1))
 
     def _adam_step(self) -> None:
-        """One Adam update of all stacked parameters (torch.optim.Adam's rule, no weight decay)."""
+        """One Adam update of all stacked parameters (torch.optim.Adam's rule, no weight decay),
+        in place on the numpy views."""
         beta1, beta2 = self.betas
         self.steps += 1
-        self.exp_avg.lerp_(self.grad, 1.0 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad, self.grad, value=1.0 - beta2)
+        m, v, g, buf = self._m, self._v, self._grad, self._buf
+        np.subtract(g, m, out=buf)                       # m <- m + (1 - beta1) (g - m)
+        buf *= 1.0 - beta1
+        m += buf
+        v *= beta2                                       # v <- beta2 v + (1 - beta2) g^2
+        np.multiply(g, g, out=buf)
+        buf *= 1.0 - beta2
+        v += buf
         bias1, bias2 = 1.0 - beta1 ** self.steps, 1.0 - beta2 ** self.steps
-        denom = (self.exp_avg_sq.sqrt() / math.sqrt(bias2)).add_(self.eps)
-        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr / bias1)
+        np.sqrt(v, out=buf)                              # denom = sqrt(v / bias2) + eps
+        buf /= math.sqrt(bias2)
+        buf += self.eps
+        np.divide(m, buf, out=buf)
+        buf *= -self.lr / bias1
+        self._flat += buf
 
-    def fit(self, obs: torch.Tensor, targets: torch.Tensor, iters: int, minibatch: int | None,
+    def fit(self, obs, targets, iters: int, minibatch: int | None,
             rng: np.random.Generator, iteration: int) -> np.ndarray:
         """Regress V_k on ``targets[k]`` ((K, B)) by ``iters`` Adam steps; return the K mean
         squared errors over the whole batch after the fit, in the targets' units.
@@ -312,47 +349,63 @@ class StackedCritics:
         (epochs of minibatches, as in the TRPO and PPO reference implementations; the
         remainder B mod ``minibatch`` of each permutation is left out).
         """
+        # overflow in float32 (targets of 1e30) is caught by the check_finite calls, which
+        # raise with the iteration; numpy's own warnings would only repeat it
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._fit(np.asarray(_numpy(obs), dtype=np.float32), _numpy(targets), iters,
+                             minibatch, rng, iteration)
+
+    def _fit(self, obs: np.ndarray, targets: np.ndarray, iters: int, minibatch: int | None,
+             rng: np.random.Generator, iteration: int) -> np.ndarray:
         n = obs.shape[0]
-        with torch.no_grad():
-            new_loc = targets.mean(-1, keepdim=True)
-            new_scale = targets.std(-1, unbiased=False, keepdim=True).clamp_min(1e-2)
-            w_last, b_last = self.params[-2], self.params[-1]
-            ratio = (self.scale / new_scale)                          # (K, 1)
-            w_last.mul_(ratio.unsqueeze(-1))
-            b_last.copy_(((self.scale * b_last.squeeze(-1) + self.loc - new_loc)
-                          / new_scale).unsqueeze(-1))
-            self.loc, self.scale = new_loc, new_scale
-            z = (targets - self.loc) / self.scale
-            # The loss is checked at the first step (bad targets) and after the fit (divergence:
-            # a non-finite loss makes the gradient, Adam's moments and so the parameters
-            # non-finite, so the final loss is non-finite too); checking every minibatch would
-            # add a tenth to the fit's cost.
-            if minibatch is None or minibatch >= n:
-                for step in range(iters):
-                    loss = self.loss_and_grad(obs, z)
-                    if step == 0:
-                        core.check_finite("value loss", loss, iteration)
-                    self._adam_step()
-            else:
-                # Epochs of minibatches: each epoch one random permutation (drawn from rng);
-                # the permuted copies are sliced into contiguous minibatches (the last, short
-                # one of an epoch is dropped).
-                per_epoch = n // minibatch
-                for step in range(iters):
-                    if step % per_epoch == 0:
-                        perm = torch.as_tensor(rng.permutation(n))
-                        obs_perm, z_perm = obs[perm], z[:, perm]
-                    lo = (step % per_epoch) * minibatch
-                    loss = self.loss_and_grad(obs_perm[lo:lo + minibatch],
-                                              z_perm[:, lo:lo + minibatch])
-                    if step == 0:
-                        core.check_finite("value loss", loss, iteration)
-                    self._adam_step()
-            loss = core.check_finite("value loss", (self.net(obs) - z).pow(2).mean(-1), iteration)
+        new_loc = targets.mean(-1, keepdims=True)
+        new_scale = np.maximum(targets.std(-1, keepdims=True), np.float32(1e-2))
+        loc, scale = self.loc.numpy(), self.scale.numpy()
+        w_last, b_last = self._p[-2], self._p[-1]
+        w_last *= (scale / new_scale)[:, :, None]
+        b_last[...] = ((scale * b_last[..., 0] + loc - new_loc) / new_scale)[..., None]
+        self.loc, self.scale = torch.from_numpy(new_loc), torch.from_numpy(new_scale)
+        z = (targets - new_loc) / new_scale
+        # The loss is checked at the first step (bad targets) and after the fit (divergence:
+        # a non-finite loss makes the gradient, Adam's moments and so the parameters
+        # non-finite, so the final loss is non-finite too); checking every minibatch would
+        # add a tenth to the fit's cost.
+        if minibatch is None or minibatch >= n:
+            for step in range(iters):
+                loss = self.loss_and_grad(obs, z)
+                if step == 0:
+                    core.check_finite("value loss", loss, iteration)
+                self._adam_step()
+        else:
+            # Epochs of minibatches: each epoch one random permutation (drawn from rng);
+            # the permuted copies are sliced into contiguous minibatches (the last, short
+            # one of an epoch is dropped).
+            per_epoch = n // minibatch
+            for step in range(iters):
+                if step % per_epoch == 0:
+                    perm = rng.permutation(n)
+                    obs_perm, z_perm = obs[perm], z[:, perm]
+                lo = (step % per_epoch) * minibatch
+                loss = self.loss_and_grad(obs_perm[lo:lo + minibatch],
+                                          z_perm[:, lo:lo + minibatch])
+                if step == 0:
+                    core.check_finite("value loss", loss, iteration)
+                self._adam_step()
+        err = self._forward(obs)[-1][..., 0] - z
+        loss = core.check_finite("value loss", np.mean(err * err, axis=-1), iteration)
         # in the targets' units the loss can overflow float32 (rewards of 1e30) though it did not
         # in the normalised ones; logged as inf it would hide that the critics are meaningless
         return core.check_finite("value loss in the targets' units",
-                                 (loss * self.scale.squeeze(-1) ** 2).double().numpy(), iteration)
+                                 (loss * new_scale[:, 0] ** 2).astype(np.float64), iteration)
+
+
+_VIEWS = ("params", "grads", "_p", "_g", "_flat", "_grad", "_m", "_v", "_buf", "_np_act",
+          "_np_act_grad")
+"""StackedCritics' attributes that are views of its vectors, rebuilt after a copy."""
+
+
+def _numpy(x) -> np.ndarray:
+    return x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 # --------------------------------------------------------------------------------------------
