@@ -15,8 +15,10 @@ and <= 1. The default seeds, 100-104, were never used to choose our settings.
 * Ours: :func:`pppo_lite.ppo.train` with ``PPOConfig(env_id="CartPole-v1")`` and the
   benchmark's own settings :data:`OURS` over its defaults (chosen on seeds 0-4, see the
   comment above :data:`CANDIDATES`), on the numpy-vectorized CartPole-v1 decorated with a zero
-  cost. The check runs once per iteration (every num_envs x n_steps steps), which can only
-  overstate our steps and time.
+  cost (:func:`pppo_lite.cmdp.make_vec_any`: Gymnasium's physics with
+  ``LeanCartPoleVectorEnv``'s step, the same states bit for bit) and with the library's default
+  ``PPOConfig.fast`` (:mod:`pppo_lite.fast.ppo`'s update). The check runs once per iteration
+  (every num_envs x n_steps steps), which can only overstate our steps and time.
 * Both clocks start before the agent and its env are built and stop when the check fires.
   Both use one torch thread (``core.setup_torch()``), the book's setting on this shared machine.
   Before timing, one short untimed run of each pays the one-off imports (``torch.optim.Adam``
