@@ -100,6 +100,8 @@ def test_clip_surrogate_grad_by_hand_and_against_autograd():
         np.testing.assert_allclose(grad, t.grad.numpy(), rtol=1e-12, atol=1e-15)
         assert info["clip_frac"] == pytest.approx(ref_info["clip_frac"])
         assert info["approx_kl"] == pytest.approx(ref_info["approx_kl"], rel=1e-9, abs=1e-12)
+        assert info["ratio_dev"] == pytest.approx(float((ref_info["ratio"] - 1).abs().max()),
+                                                  rel=1e-12)
     with pytest.raises(ValueError, match="clip_eps"):
         fast_pppo.clip_surrogate_grad(lp, lo, la, 0.0)
     with pytest.raises(ValueError, match="one 1-d shape"):

@@ -21,7 +21,7 @@ from scipy.special import expit as _expit
 from torch import nn
 
 __all__ = ["numpy_forward", "numpy_forward_cached", "numpy_backward", "numpy_backprop_supported",
-           "sample_categorical", "sample_two_actions"]
+           "sample_categorical", "sample_two_actions", "log_softmax"]
 
 
 def sample_categorical(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -47,6 +47,14 @@ def sample_two_actions(logits: np.ndarray, uniforms) -> tuple[np.ndarray, np.nda
     u = uniforms(total) * total                  # u < total: the last action is never passed
     act = (e0 < u).astype(np.int64)
     return act, np.where(act == 1, z1, z0) - np.log(total)
+
+
+def log_softmax(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (log pi(.|s), pi(.|s)) of a batch of logits, shifted by their row maximum."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    ez = np.exp(z)
+    total = ez.sum(axis=1, keepdims=True)
+    return z - np.log(total), ez / total
 
 
 _NUMPY_ACTIVATIONS = {nn.Sigmoid: _expit, nn.Tanh: np.tanh,

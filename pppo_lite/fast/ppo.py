@@ -22,8 +22,9 @@ import numpy as np
 import torch
 
 from pppo_lite import core
-from pppo_lite.fast.nets import numpy_backprop_supported, numpy_backward, numpy_forward_cached
-from pppo_lite.fast.pppo import _log_softmax, clip_surrogate_grad
+from pppo_lite.fast.nets import (log_softmax, numpy_backprop_supported, numpy_backward,
+                                 numpy_forward_cached)
+from pppo_lite.fast.pppo import clip_surrogate_grad
 
 __all__ = ["supports", "ppo_update"]
 
@@ -94,7 +95,7 @@ def ppo_update(agent, optimizer: torch.optim.Optimizer, data: dict, cfg, generat
             x, a = obs[idx], act[idx]
             rows = np.arange(len(idx))
             logits, actor_cache = numpy_forward_cached(actor, x)
-            logp_all, probs = _log_softmax(logits)
+            logp_all, probs = log_softmax(logits)
             logp = logp_all[rows, a]
             adv = _normalize(adv_all[idx]) if cfg.normalize_adv else adv_all[idx]
             surr, g_logp, info = clip_surrogate_grad(logp, logp_old_all[idx], adv, cfg.clip_eps)
@@ -121,7 +122,7 @@ def ppo_update(agent, optimizer: torch.optim.Optimizer, data: dict, cfg, generat
             optimizer.step()
             n_updates += 1
             kls.append(info["approx_kl"]); clips.append(info["clip_frac"])
-            ratio_dev = max(ratio_dev, float(np.abs(np.exp(logp - logp_old_all[idx]) - 1).max()))
+            ratio_dev = max(ratio_dev, info["ratio_dev"])
         if kl_stop:
             break
     return dict(policy_loss=float(pl), value_loss=float(vl), entropy=float(ent),

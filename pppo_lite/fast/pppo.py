@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from pppo_lite import core
-from pppo_lite.fast.nets import (numpy_backprop_supported, numpy_backward, numpy_forward,
-                                 numpy_forward_cached)
+from pppo_lite.fast.nets import (log_softmax, numpy_backprop_supported, numpy_backward,
+                                 numpy_forward, numpy_forward_cached)
 
 __all__ = ["supports", "policy_at", "cost_grad", "ppo_clip_steps", "step_kl", "kl_direction",
            "fisher_product", "fit_critics", "episode_gae", "clip_surrogate_grad"]
@@ -49,14 +49,6 @@ def supports(agent, cfg) -> bool:
 
 
 # ------------------------------------------------------------------------- one forward pass
-def _log_softmax(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (log pi(.|s), pi(.|s)) of a batch of logits, shifted by their row maximum."""
-    z = logits - logits.max(axis=1, keepdims=True)
-    ez = np.exp(z)
-    total = ez.sum(axis=1, keepdims=True)
-    return z - np.log(total), ez / total
-
-
 _MEMO = threading.local()     # per thread: fast.seeds trains several agents side by side
 _PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
@@ -83,7 +75,7 @@ def _forward(agent, data) -> tuple:
     act = data.act.numpy().astype(np.int64)
     rows = np.arange(len(act))
     logits, cache = numpy_forward_cached(agent.policy.logits_net, obs)
-    logp_all, probs = _log_softmax(logits)
+    logp_all, probs = log_softmax(logits)
     value = (obs, rows, act, logp_all[rows, act], probs, logp_all, cache)
     _MEMO.entry = dict(agent=agent, data=data, theta=[p.detach().clone() for p in params],
                        value=value)
@@ -119,6 +111,7 @@ def clip_surrogate_grad(logp: np.ndarray, logp_old: np.ndarray, adv: np.ndarray,
     """Return (L^CLIP, d L^CLIP / d logp, info): :func:`pppo_lite.ppo.clip_surrogate`
     (unweighted) with its gradient written out.
 
+    ``info`` holds ``clip_frac``, ``approx_kl`` and ``ratio_dev`` (max |r - 1|).
     Per sample, d/d r min(r A, clip(r) A) is A where the unclipped term is the one that counts
     and 0 where the clip binds; d r / d logp = r. So d L / d logp_t = A_t r_t [not clipped_t] / B.
     """
@@ -136,7 +129,8 @@ def clip_surrogate_grad(logp: np.ndarray, logp_old: np.ndarray, adv: np.ndarray,
     objective = float(np.minimum(unclipped, clipped).sum() / n)
     grad = np.where(active, 0.0, unclipped).astype(logp.dtype, copy=False) / n
     info = {"clip_frac": float(active.sum() / n),
-            "approx_kl": float(((ratio - 1) - log_ratio).sum() / n)}
+            "approx_kl": float(((ratio - 1) - log_ratio).sum() / n),
+            "ratio_dev": float(np.abs(ratio - 1).max()) if len(adv) else 0.0}
     return objective, grad, info
 
 
@@ -159,7 +153,7 @@ def ppo_clip_steps(agent, policy_opt, data, cfg, iteration: int) -> tuple[float,
 def step_kl(agent, data, dist_k: torch.Tensor) -> float:
     """mean_s KL(pi_k(.|s) || pi_theta(.|s)) at the current theta, pi_k given by ``dist_k``."""
     logp_all_k = dist_k.numpy()
-    logp_all = _log_softmax(numpy_forward(agent.policy.logits_net, data.obs.numpy()))[0]
+    logp_all = log_softmax(numpy_forward(agent.policy.logits_net, data.obs.numpy()))[0]
     return float((np.exp(logp_all_k) * (logp_all_k - logp_all)).sum(1).mean())
 
 
