@@ -3,7 +3,8 @@ pppo_lite.core, and the fast pieces' own checks against autograd and explicit He
 
 * fast_cpo.fisher_product (the network's Jacobian: a softmax's logits, a Gaussian's means)
   against core.fisher_product (double backprop) and an explicit autograd Hessian of the KL:
-  the same matrix, so in float64 equal to 1e-10 relative; in float32 the two orders of summation
+  the same matrix (formed once, as for small networks, or applied through J), so in float64
+  equal to 1e-10 relative; in float32 the two orders of summation
   differ by rounding, which 10 conjugate-gradient iterations amplify (by about the condition
   number of the damped Fisher matrix) to ~4e-5 relative in the step: checked to 1e-3. Where the
   Jacobian does not apply, fast_cpo.fisher_product *is* the reference: bit for bit.
@@ -34,13 +35,23 @@ def one_thread():
 
 
 # ----------------------------------------------------------------------- Fisher-vector products
-def test_jacobian_fisher_products_match_explicit_kl_hessian():
+@pytest.fixture(params=["H formed", "products through J"])
+def fisher_form(request, monkeypatch):
+    """Both ways fisher_vector_product_jacobian computes H v: the small networks of these tests
+    form H; with EXPLICIT_FISHER_MAX = 0 each product goes through J, as for large networks."""
+    if request.param == "products through J":
+        monkeypatch.setattr(fast_cpo, "EXPLICIT_FISHER_MAX", 0)
+    return request.param
+
+
+def test_jacobian_fisher_products_match_explicit_kl_hessian(fisher_form):
     # The Gauss-Newton form J^T (diag p - p p^T) J / B of the Fisher matrix is the exact KL
-    # Hessian of a softmax policy; compare with autograd's Hessian, for each activation and a
-    # deeper net.
+    # Hessian of a softmax policy; compare with autograd's Hessian, for each activation, a
+    # deeper net, and two actions (where H is formed from the logits' difference alone).
     gen = torch.Generator().manual_seed(5)
-    for activation, hidden in (("sigmoid", [3]), ("tanh", [4, 3]), ("relu", [5])):
-        net = core.mlp([4, *hidden, 3], activation, "truncated_normal", gen, output_gain=10.0)
+    for activation, hidden, n_act in (("sigmoid", [3], 3), ("tanh", [4, 3], 3), ("relu", [5], 3),
+                                      ("sigmoid", [6], 2), ("tanh", [4, 3], 2)):
+        net = core.mlp([4, *hidden, n_act], activation, "truncated_normal", gen, output_gain=10.0)
         policy = core.CategoricalPolicy(net).double()
         obs = torch.randn(40, 4, generator=gen, dtype=torch.float64)
         logits, jac = fast_cpo.logits_jacobian(policy.logits_net, obs)
@@ -48,6 +59,10 @@ def test_jacobian_fisher_products_match_explicit_kl_hessian():
         # J against autograd: row (state 7, action 1) is the gradient of that logit.
         row = core.flat_grad(policy.logits(obs)[7, 1], policy.parameters())
         torch.testing.assert_close(jac[7, 1], row, rtol=1e-12, atol=1e-14)
+        # With rows, the Jacobians of those combinations of the logits.
+        rows = torch.randn(2, n_act, generator=gen, dtype=torch.float64)
+        _, jac_rows = fast_cpo.logits_jacobian(policy.logits_net, obs, rows)
+        torch.testing.assert_close(jac_rows, rows @ jac, rtol=1e-12, atol=1e-13)
         h = explicit_kl_hessian(policy, obs)
         fvp = fast_cpo.fisher_vector_product_jacobian(policy, obs, damping=0.1)
         for _ in range(3):
@@ -61,7 +76,8 @@ def test_jacobian_fisher_products_match_explicit_kl_hessian():
 
 
 @pytest.mark.parametrize("activation, hidden", [("tanh", (6, 4)), ("relu", (5,))])
-def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation, hidden):
+def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation, hidden,
+                                                                     fisher_form):
     # mu's Jacobian with diag(sigma^-2) on the mean network's parameters, 2 I on log sigma: the
     # exact Hessian of the Gaussian KL at theta_k (sigma away from 1, so the weights matter).
     gen = torch.Generator().manual_seed(11)
@@ -84,9 +100,10 @@ def test_gaussian_jacobian_fisher_products_match_explicit_kl_hessian(activation,
     assert fast_cpo.fisher_vector_product_jacobian(policy, obs) is None
 
 
-def test_fast_fisher_product_matches_the_double_backprop_reference():
+@pytest.mark.parametrize("n_act", [2, 3])
+def test_fast_fisher_product_matches_the_double_backprop_reference(n_act, fisher_form):
     gen = torch.Generator().manual_seed(2)
-    policy = core.CategoricalPolicy(core.mlp([4, 6, 3], "sigmoid", "truncated_normal", gen,
+    policy = core.CategoricalPolicy(core.mlp([4, 6, n_act], "sigmoid", "truncated_normal", gen,
                                              output_gain=10.0)).double()
     obs = torch.randn(60, 4, generator=gen, dtype=torch.float64)
     fast, ref = (f(policy, obs, 0.05) for f in (fast_cpo.fisher_product, core.fisher_product))

@@ -36,7 +36,8 @@ from pppo_lite import core
 from pppo_lite.fast.nets import ACTIVATION_GRADS
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
-           "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae", "JACOBIAN_MAX_ENTRIES"]
+           "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae",
+           "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -47,11 +48,14 @@ _ACTIVATION_GRADS = {nn.Sigmoid: lambda h: h * (1.0 - h), nn.Tanh: lambda h: 1.0
 """d activation / d input written in terms of the activation's output h, per module type."""
 
 
-def logits_jacobian(net: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+def logits_jacobian(net: nn.Module, obs: torch.Tensor, rows: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Return (logits (B, A), J (B, A, n)): each state's Jacobian of the logits with respect to
     the flat parameters of ``net`` (in the order of :func:`pppo_lite.core.flat_params`), or None
     when ``net`` is not an ``nn.Sequential`` of ``nn.Linear`` layers and sigmoid/tanh/ReLU
-    activations (the networks of :func:`pppo_lite.core.mlp`).
+    activations (the networks of :func:`pppo_lite.core.mlp`). With ``rows`` (m, A), the
+    Jacobians of the m combinations ``rows @ logits`` instead, (B, m, n): the same pass started
+    from ``rows`` in place of the identity.
 
     Backpropagation written out for all states and all outputs at once: with a_0 = s, z_l =
     W_l a_{l-1} + b_l, a_l = sigma(z_l), and D_l = d logits / d z_l (B, A, width),
@@ -77,11 +81,13 @@ def logits_jacobian(net: nn.Module, obs: torch.Tensor) -> tuple[torch.Tensor, to
             a.append(act(z) if act is not None else z)
         logits = a[-1]
         n_states, n_out = logits.shape
-        d = torch.eye(n_out, dtype=logits.dtype).expand(n_states, n_out, n_out)   # D_L
+        start = torch.eye(n_out, dtype=logits.dtype) if rows is None else rows.to(logits.dtype)
+        d = start.expand(n_states, *start.shape)                                 # D_L
         pieces = []
         for l in range(len(layers) - 1, -1, -1):
             pieces.append(d)                                              # d logits / d b_l
-            pieces.append((d.unsqueeze(-1) * a[l][:, None, None, :]).reshape(n_states, n_out, -1))
+            pieces.append((d.unsqueeze(-1) * a[l][:, None, None, :])
+                          .reshape(n_states, d.shape[1], -1))
             if l > 0:
                 d = (d @ layers[l].weight) * _ACTIVATION_GRADS[type(acts[l - 1])](a[l]).unsqueeze(1)
         return logits, torch.cat(pieces[::-1], dim=-1)
@@ -106,9 +112,10 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
       Jacobian) and 2 I on log sigma.
 
     With J computed once (B x A x n numbers) each product is two small matrix products instead
-    of a double-backpropagation pass: on the report's network (72 parameters) it is an order of
-    magnitude cheaper. The same products as :func:`pppo_lite.core.fisher_vector_product` up to
-    rounding (``tests/test_fast_cpo.py``).
+    of a double-backpropagation pass, and for a small network (:data:`EXPLICIT_FISHER_MAX`
+    parameters) H itself is formed once and each product is one n x n product: on the report's
+    network (72 parameters) an order of magnitude cheaper. The same products as
+    :func:`pppo_lite.core.fisher_vector_product` up to rounding (``tests/test_fast_cpo.py``).
     """
     if not (isinstance(damping, (int, float)) and math.isfinite(damping) and damping >= 0):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
@@ -123,12 +130,18 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
     if [id(p) for p in net_params] != [id(p) for p in net.parameters()] \
             or (log_std is not None and len(params) == len(net_params)):
         return None     # a frozen layer or log sigma: the flat vector is not the Jacobian's
-    out = logits_jacobian(net, obs)
+    n_net = sum(p.numel() for p in net_params)
+    last = net[-1] if isinstance(net, nn.Sequential) and len(net) else None
+    # two actions: diag(p) - p p^T = p_0 p_1 (1, -1)^T (1, -1), so only the Jacobian of the
+    # logits' difference is needed
+    pair = (log_std is None and n_net <= EXPLICIT_FISHER_MAX and isinstance(last, nn.Linear)
+            and last.out_features == 2)
+    out = logits_jacobian(net, obs, torch.tensor([[1.0, -1.0]]) if pair else None)
     if out is None:
         return None
     outputs, jac = out
     n_states = jac.shape[0]
-    jac2 = jac.reshape(-1, jac.shape[-1])                 # (B A, n)
+    jac2 = jac.reshape(-1, jac.shape[-1])                 # (B A, n), or (B, n) for a pair
     if log_std is None:
         probs = torch.softmax(outputs, dim=-1)
         curvature = lambda jv: probs * (jv - (probs * jv).sum(-1, keepdim=True))  # noqa: E731
@@ -139,11 +152,27 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
         sigma_at = sum(p.numel() for p in params[:[id(p) for p in params].index(id(log_std))])
     n_params = jac.shape[-1] + (0 if log_std is None else log_std.numel())
 
-    def fvp(v: torch.Tensor) -> torch.Tensor:
+    def check(v: torch.Tensor) -> torch.Tensor:
         v = v.detach().to(jac.dtype)
         if v.shape != (n_params,):
             raise ValueError(f"fisher_vector_product_jacobian: v has shape {tuple(v.shape)}, the "
                              f"parameters ({n_params},)")
+        return v
+
+    if n_net <= EXPLICIT_FISHER_MAX:
+        h = _explicit_fisher(jac, probs if log_std is None else None,
+                             None if log_std is None else inv_var, pair)
+        if sigma_at is not None:                 # 2 I on log sigma, between the mean's blocks
+            k = log_std.numel()
+            net_at = torch.cat([torch.arange(sigma_at), torch.arange(sigma_at + k, n_params)])
+            full = torch.zeros(n_params, n_params, dtype=h.dtype)
+            full[net_at.unsqueeze(1), net_at] = h
+            full[range(sigma_at, sigma_at + k), range(sigma_at, sigma_at + k)] = 2.0
+            h = full
+        return lambda v: h @ (v := check(v)) + damping * v
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        v = check(v)
         if sigma_at is None:
             v_net = v
         else:
@@ -156,6 +185,30 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
         return hv + damping * v
 
     return fvp
+
+
+EXPLICIT_FISHER_MAX = 256
+"""Network parameters up to which :func:`fisher_vector_product_jacobian` forms H (n x n) once
+and each product is H v: for the report's 72 parameters forming H costs about what two products
+through J do, and conjugate gradient takes 20."""
+
+
+def _explicit_fisher(jac: torch.Tensor, probs: torch.Tensor | None, inv_var: torch.Tensor | None,
+                     pair: bool) -> torch.Tensor:
+    """H on the network's parameters, (n, n): (1/B) sum_s J_s^T C_s J_s with C_s = diag(p_s) -
+    p_s p_s^T (softmax; for a ``pair`` of actions ``jac`` holds the logits' difference and C_s
+    = p_0 p_1) or diag(sigma^-2) (Gaussian)."""
+    n_states, n = jac.shape[0], jac.shape[-1]
+    if pair:
+        d = jac[:, 0]
+        h = d.T @ ((probs[:, 0] * probs[:, 1]).unsqueeze(1) * d)
+    elif probs is not None:
+        weighted = probs.unsqueeze(-1) * jac                 # diag(p_s) J_s
+        q = weighted.sum(1)                                  # p_s^T J_s
+        h = jac.reshape(-1, n).T @ weighted.reshape(-1, n) - q.T @ q
+    else:
+        h = jac.reshape(-1, n).T @ (jac * inv_var.unsqueeze(-1)).reshape(-1, n)
+    return h / n_states
 
 
 JACOBIAN_MAX_ENTRIES = 2_000_000
