@@ -269,6 +269,45 @@ def test_stacked_critics_match_the_value_critics(activation):
     assert np.all(loss_ref < 0.5 * loss0)                  # the fits moved the critics
 
 
+def test_fits_taken_together_are_each_runs_own_fit_bit_for_bit():
+    # fit_together (the fits of runs trained side by side) against each run's own fit on a copy:
+    # the same losses, critics and Adam state exactly; a fit with non-finite targets raises
+    # what its own fit raises and the others go on; a full-batch fit is taken alone.
+    import copy
+    rng = np.random.default_rng(7)
+    critics = [fast_cpo.StackedCritics(4, (64,), "tanh", torch.Generator().manual_seed(s))
+               for s in range(4)]
+    for c in critics:                     # one fit each before: Adam's moments are not zero
+        c.fit(torch.randn(100, 4), torch.rand(2, 100), 3, 32, np.random.default_rng(0), 0)
+    asks = []
+    for j, c in enumerate(critics):
+        n = 300 + 57 * j                  # batches of different sizes
+        obs = torch.as_tensor(rng.normal(size=(n, 4)), dtype=torch.float32)
+        targets = torch.as_tensor(rng.normal(50, 20, size=(2, n)), dtype=torch.float32)
+        if j == 2:
+            targets[1, 5] = float("nan")
+        asks.append([c, obs, targets, 40, None if j == 3 else 64, np.random.default_rng(j), 9])
+    own = copy.deepcopy(asks)
+    calls = []
+    inner = fast_cpo._fit_jointly
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fast_cpo, "_fit_jointly", lambda m, *a: (calls.append(len(m)), inner(m, *a)))
+        got = fast_cpo.fit_together(asks)
+    assert calls[0] == 3 and calls[1:] == [2]         # 3 together; 2 after one failed; 1 alone
+    for j, (a, b) in enumerate(zip(asks, own)):
+        if j == 2:
+            with pytest.raises(FloatingPointError) as want:
+                b[0].fit(*b[1:])
+            assert isinstance(got[j], FloatingPointError) and str(got[j]) == str(want.value)
+            continue
+        want = b[0].fit(*b[1:])
+        assert np.array_equal(got[j], want)
+        for name in ("flat", "grad", "exp_avg", "exp_avg_sq", "loc", "scale"):
+            assert torch.equal(getattr(a[0], name), getattr(b[0], name)), (j, name)
+        assert a[0].steps == b[0].steps
+        assert a[5].integers(1 << 30) == b[5].integers(1 << 30)     # the same draws
+
+
 # ----------------------------------------------------------------------- GAE
 @pytest.mark.parametrize("lambdas", [(0.95, 0.95), (0.97, 0.5)])
 def test_fast_gae_is_the_reference_bit_for_bit(lambdas):

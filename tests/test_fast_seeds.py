@@ -6,6 +6,7 @@ import pytest
 import pppo_lite
 from pppo_lite import core
 from pppo_lite import experiment as ex
+from pppo_lite.fast import cpo as fast_cpo
 from pppo_lite.fast import sdqn as fast_sdqn
 from pppo_lite.fast import seeds as fast_seeds
 
@@ -49,6 +50,11 @@ def test_a_batched_group_trains_every_seed_as_it_trains_alone(algo, fields, monk
         assert len(a) == fields["iterations"] and a.same_as(b)
     assert calls == [3] * fields["iterations"]
     assert all(r["batched_with"] == 3 for r in records)
+    if algo == "cpo":                     # the critics' fits were taken together as well
+        monkeypatch.undo()
+        together, fits = group_counting(monkeypatch, fast_cpo, "fit_together", specs)
+        assert fits == [3] * fields["iterations"]
+        assert all(a.same_as(b) for a, b in zip(alone, histories(together)))
 
 
 def test_a_batched_sdqn_group_takes_its_q_steps_together_and_trains_every_seed_as_alone(

@@ -26,6 +26,7 @@ the reward and cost GAE recursions run as one pass over twice the columns.
 from __future__ import annotations
 
 import math
+import threading
 from typing import Callable
 
 import numpy as np
@@ -37,7 +38,7 @@ from pppo_lite.fast.nets import ACTIVATION_GRADS
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
            "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae",
-           "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX"]
+           "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX", "fit_together", "minibatch_rows"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,9 +336,10 @@ class StackedCritics:
         self._views()
 
     def _forward(self, obs: np.ndarray) -> list[np.ndarray]:
-        """Activations of every layer, the input first: (K, B, width); the last is (K, B, 1)."""
+        """Activations of every layer, the input first: (K, B, width); the last is (K, B, 1).
+        ``obs`` is (B, obs_dim) for all critics, or (K, B, obs_dim): a batch per critic."""
         x = np.asarray(obs, dtype=np.float32)
-        out = [np.broadcast_to(x, (self.n_critics, *x.shape))]
+        out = [x if x.ndim == 3 else np.broadcast_to(x, (self.n_critics, *x.shape))]
         n_layers = len(self._p) // 2
         for i in range(n_layers):
             z = np.matmul(out[-1], self._p[2 * i])
@@ -402,6 +404,9 @@ class StackedCritics:
         (epochs of minibatches, as in the TRPO and PPO reference implementations; the
         remainder B mod ``minibatch`` of each permutation is left out).
         """
+        hook = getattr(_FIT, "hook", None)
+        if hook is not None:                  # trained side by side (pppo_lite.fast.seeds)
+            return hook(self, obs, targets, iters, minibatch, rng, iteration)
         # overflow in float32 (targets of 1e30) is caught by the check_finite calls, which
         # raise with the iteration; numpy's own warnings would only repeat it
         with np.errstate(over="ignore", invalid="ignore"):
@@ -410,7 +415,30 @@ class StackedCritics:
 
     def _fit(self, obs: np.ndarray, targets: np.ndarray, iters: int, minibatch: int | None,
              rng: np.random.Generator, iteration: int) -> np.ndarray:
-        n = obs.shape[0]
+        z, new_scale = self._standardise(targets)
+        # The loss is checked at the first step (bad targets) and after the fit (divergence:
+        # a non-finite loss makes the gradient, Adam's moments and so the parameters
+        # non-finite, so the final loss is non-finite too); checking every minibatch would
+        # add a tenth to the fit's cost.
+        if minibatch is None or minibatch >= obs.shape[0]:
+            for step in range(iters):
+                loss = self.loss_and_grad(obs, z)
+                if step == 0:
+                    core.check_finite("value loss", loss, iteration)
+                self._adam_step()
+        else:
+            rows = minibatch_rows(obs.shape[0], iters, minibatch, rng)
+            obs_mb, z_mb = obs[rows], z[:, rows]                # (iters, mb, d), (K, iters, mb)
+            for step in range(iters):
+                loss = self.loss_and_grad(obs_mb[step], z_mb[:, step])
+                if step == 0:
+                    core.check_finite("value loss", loss, iteration)
+                self._adam_step()
+        return self._final_loss(obs, z, new_scale, iteration)
+
+    def _standardise(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Set loc and scale to the targets' mean and standard deviation, rescaling the last
+        layer so that V is unchanged; return (the standardised targets, the new scale)."""
         new_loc = targets.mean(-1, keepdims=True)
         new_scale = np.maximum(targets.std(-1, keepdims=True), np.float32(1e-2))
         loc, scale = self.loc.numpy(), self.scale.numpy()
@@ -418,38 +446,149 @@ class StackedCritics:
         w_last *= (scale / new_scale)[:, :, None]
         b_last[...] = ((scale * b_last[..., 0] + loc - new_loc) / new_scale)[..., None]
         self.loc, self.scale = torch.from_numpy(new_loc), torch.from_numpy(new_scale)
-        z = (targets - new_loc) / new_scale
-        # The loss is checked at the first step (bad targets) and after the fit (divergence:
-        # a non-finite loss makes the gradient, Adam's moments and so the parameters
-        # non-finite, so the final loss is non-finite too); checking every minibatch would
-        # add a tenth to the fit's cost.
-        if minibatch is None or minibatch >= n:
-            for step in range(iters):
-                loss = self.loss_and_grad(obs, z)
-                if step == 0:
-                    core.check_finite("value loss", loss, iteration)
-                self._adam_step()
-        else:
-            # Epochs of minibatches: each epoch one random permutation (drawn from rng);
-            # the permuted copies are sliced into contiguous minibatches (the last, short
-            # one of an epoch is dropped).
-            per_epoch = n // minibatch
-            for step in range(iters):
-                if step % per_epoch == 0:
-                    perm = rng.permutation(n)
-                    obs_perm, z_perm = obs[perm], z[:, perm]
-                lo = (step % per_epoch) * minibatch
-                loss = self.loss_and_grad(obs_perm[lo:lo + minibatch],
-                                          z_perm[:, lo:lo + minibatch])
-                if step == 0:
-                    core.check_finite("value loss", loss, iteration)
-                self._adam_step()
+        return (targets - new_loc) / new_scale, new_scale
+
+    def _final_loss(self, obs: np.ndarray, z: np.ndarray, new_scale: np.ndarray,
+                    iteration: int) -> np.ndarray:
         err = self._forward(obs)[-1][..., 0] - z
         loss = core.check_finite("value loss", np.mean(err * err, axis=-1), iteration)
         # in the targets' units the loss can overflow float32 (rewards of 1e30) though it did not
         # in the normalised ones; logged as inf it would hide that the critics are meaningless
         return core.check_finite("value loss in the targets' units",
                                  (loss * new_scale[:, 0] ** 2).astype(np.float64), iteration)
+
+    # ---- several runs' fits as one (pppo_lite.fast.seeds) ----
+    def _joint_key(self, n: int, iters: int, minibatch: int | None):
+        """A key equal for fits that :func:`fit_together` takes as one, or None for a fit it
+        leaves to :meth:`fit` (full-batch steps: their batches differ in size)."""
+        if type(self) is not StackedCritics or minibatch is None or minibatch >= n or iters < 1:
+            return None
+        return (tuple(self._shapes), self.activation, self.lr, self.betas, self.eps, self.steps,
+                iters, minibatch)
+
+    @classmethod
+    def _joined(cls, parts: list) -> "StackedCritics":
+        """One StackedCritics holding the critics of ``parts`` (of one :meth:`_joint_key`) side
+        by side on the critics' axis, with their Adam moments: copies, see :meth:`_part_back`."""
+        joined = cls.__new__(cls)
+        first = parts[0]
+        joined.__dict__.update({k: v for k, v in first.__dict__.items() if k not in _VIEWS})
+        joined._shapes = [(len(parts) * s[0], *s[1:]) for s in first._shapes]
+        for name in ("flat", "exp_avg", "exp_avg_sq"):
+            layers = zip(*(p._layers(getattr(p, name)) for p in parts))
+            setattr(joined, name, torch.cat([torch.cat(ls).reshape(-1) for ls in layers]))
+        joined.grad = torch.zeros_like(joined.flat)
+        joined.n_critics = len(parts) * first.n_critics
+        joined._views()
+        return joined
+
+    def _layers(self, vec: torch.Tensor) -> list[torch.Tensor]:
+        return [t.view(s) for t, s in zip(vec.split([math.prod(s) for s in self._shapes]),
+                                          self._shapes)]
+
+    def _part_back(self, joined: "StackedCritics", j: int) -> None:
+        """Take back this part's critics (the ``j``-th of :meth:`_joined`) after a joint fit."""
+        k = self.n_critics
+        for name in ("flat", "grad", "exp_avg", "exp_avg_sq"):
+            for mine, theirs in zip(self._layers(getattr(self, name)),
+                                    joined._layers(getattr(joined, name))):
+                mine.copy_(theirs[j * k:(j + 1) * k])
+        self.steps = joined.steps
+
+
+def minibatch_rows(n: int, iters: int, minibatch: int, rng: np.random.Generator) -> np.ndarray:
+    """The index sets of :func:`pppo_lite.core.minibatches` (the minibatch case) as one
+    (iters, minibatch) array, drawn from ``rng`` in the same order."""
+    per_epoch = n // minibatch
+    rows = np.empty((iters, minibatch), dtype=np.int64)
+    for step in range(iters):
+        if step % per_epoch == 0:
+            perm = rng.permutation(n)
+        lo = (step % per_epoch) * minibatch
+        rows[step] = perm[lo:lo + minibatch]
+    return rows
+
+
+_FIT = threading.local()
+"""Per thread: ``hook``, set by :func:`pppo_lite.fast.seeds.run_group`, takes this thread's
+:meth:`StackedCritics.fit` calls to be answered by :func:`fit_together` with the other runs'."""
+
+
+def fit_together(asks: list) -> list:
+    """Answer several runs' ``StackedCritics.fit`` calls, each ask ``(critics, obs, targets,
+    iters, minibatch, rng, iteration)``: each its losses, or the exception its fit raised.
+
+    Fits of one :meth:`StackedCritics._joint_key` run as one StackedCritics of all their
+    critics (each run's minibatches drawn from its own ``rng``, as :meth:`StackedCritics.fit`
+    draws them; each critic's loss, gradient and Adam state only involve its own slice, and a
+    stacked product is the same product per slice), so each run ends with the critics and
+    losses its own fit gives, bit for bit (``tests/test_fast_seeds.py``). Others fit alone."""
+    out: list = [None] * len(asks)
+    groups: dict = {}
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i, (critics, obs, targets, iters, minibatch, rng, iteration) in enumerate(asks):
+            obs = np.asarray(_numpy(obs), dtype=np.float32)
+            targets = _numpy(targets)
+            key = critics._joint_key(obs.shape[0], iters, minibatch)
+            if key is None:
+                out[i] = _outcome(critics._fit, obs, targets, iters, minibatch, rng, iteration)
+            else:
+                groups.setdefault(key, []).append((i, critics, obs, targets, rng, iteration))
+        for key, members in groups.items():
+            iters, minibatch = key[-2:]
+            prepared = []
+            for i, critics, obs, targets, rng, iteration in members:
+                z, new_scale = critics._standardise(targets)
+                rows = minibatch_rows(obs.shape[0], iters, minibatch, rng)
+                prepared.append((i, critics, obs, z, new_scale, obs[rows], z[:, rows], iteration))
+            _fit_jointly(prepared, iters, out)
+    return out
+
+
+def _fit_jointly(members: list, iters: int, out: list) -> None:
+    """The minibatch loop of :meth:`StackedCritics._fit` for all ``members`` at once, then each
+    member's final loss into ``out``; a member whose first loss is not finite gets the error
+    the reference raises there, and the others start over without it."""
+    if len(members) == 1:
+        i, critics, obs, z, new_scale, obs_mb, z_mb, iteration = members[0]
+        out[i] = _outcome(_fit_alone, critics, obs, z, new_scale, obs_mb, z_mb, iters, iteration)
+        return
+    joined = StackedCritics._joined([m[1] for m in members])
+    k = members[0][1].n_critics
+    # (iters, S K, mb, d) and (iters, S K, mb): each run's minibatch once per critic of its own
+    x = np.repeat(np.stack([m[5] for m in members], axis=1), k, axis=1)
+    z = np.concatenate([m[6] for m in members], axis=0).transpose(1, 0, 2)
+    for step in range(iters):
+        loss = joined.loss_and_grad(x[step], z[step])
+        if step == 0:
+            failed = [j for j in range(len(members))
+                      if not torch.isfinite(loss[j * k:(j + 1) * k]).all()]
+            if failed:
+                for j in failed:
+                    out[members[j][0]] = _outcome(core.check_finite, "value loss",
+                                                  loss[j * k:(j + 1) * k], members[j][7])
+                _fit_jointly([m for j, m in enumerate(members) if j not in failed], iters, out)
+                return
+        joined._adam_step()
+    for j, (i, critics, obs, z_j, new_scale, _, _, iteration) in enumerate(members):
+        critics._part_back(joined, j)
+        out[i] = _outcome(critics._final_loss, obs, z_j, new_scale, iteration)
+
+
+def _fit_alone(critics, obs, z, new_scale, obs_mb, z_mb, iters, iteration):
+    for step in range(iters):
+        loss = critics.loss_and_grad(obs_mb[step], z_mb[:, step])
+        if step == 0:
+            core.check_finite("value loss", loss, iteration)
+        critics._adam_step()
+    return critics._final_loss(obs, z, new_scale, iteration)
+
+
+def _outcome(fn, *args):
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - raised in the run's own thread
+        return e
 
 
 _VIEWS = ("params", "grads", "_p", "_g", "_flat", "_grad", "_m", "_v", "_buf", "_np_act",

@@ -40,6 +40,7 @@ from typing import Sequence
 import numpy as np
 
 from pppo_lite import cmdp, core
+from pppo_lite.fast import cpo as fast_cpo
 from pppo_lite.fast import nets
 from pppo_lite.fast import sdqn as fast_sdqn
 
@@ -242,6 +243,11 @@ class Rendezvous:
         """``update(agent, mb, iteration)`` (sDQN's Q step), taken with the other runs'."""
         return self._ask("q_step", (update, agent, mb, iteration))
 
+    def critic_fit(self, critics, *args):
+        """``critics.fit(*args)`` (CPO's :class:`~pppo_lite.fast.cpo.StackedCritics`), taken
+        with the other runs' by :func:`pppo_lite.fast.cpo.fit_together`."""
+        return self._ask("critic_fit", (critics, *args))
+
     def enter(self) -> None:
         """A run's thread starts: it computes only while it holds the baton."""
         self.baton.acquire()
@@ -274,13 +280,19 @@ class Rendezvous:
         if not self._asks or len(self._asks) < self._live:
             return
         asks, self._asks = self._asks, {}
-        hooks = getattr(core._ROLLOUT, "hook", None), getattr(fast_sdqn._BATCH, "hook", None)
-        core._ROLLOUT.hook = fast_sdqn._BATCH.hook = None     # this thread answers for itself
+        hooks = [getattr(place, "hook", None) for place in _HOOKS]
+        for place in _HOOKS:                                   # this thread answers for itself
+            place.hook = None
         try:
             self._answer_collects({t: a for t, (kind, a) in asks.items() if kind == "collect"})
             self._answer_q_steps({t: a for t, (kind, a) in asks.items() if kind == "q_step"})
+            fits = [(t, a) for t, (kind, a) in asks.items() if kind == "critic_fit"]
+            if fits:
+                self._answers.update(zip([t for t, _ in fits],
+                                         fast_cpo.fit_together([a for _, a in fits])))
         finally:
-            core._ROLLOUT.hook, fast_sdqn._BATCH.hook = hooks
+            for place, hook in zip(_HOOKS, hooks):
+                place.hook = hook
             self._cond.notify_all()
 
     def _answer_collects(self, asks: dict) -> None:
@@ -314,6 +326,11 @@ class Rendezvous:
             self._answers.update(zip(tids, losses))
 
 
+_HOOKS = (core._ROLLOUT, fast_sdqn._BATCH, fast_cpo._FIT)
+"""The thread-local places whose ``hook`` sends a run's calls to its Rendezvous: episodes, sDQN's
+Q steps, CPO's critic fits."""
+
+
 def _reference(env, act_fn, rng, max_steps):
     try:
         return core.collect_episodes(env, act_fn, rng, max_steps)
@@ -331,13 +348,16 @@ def run_group(specs: Sequence, criteria) -> list:
 
     def work(i: int) -> None:
         rendezvous.enter()
-        core._ROLLOUT.hook, fast_sdqn._BATCH.hook = rendezvous.collect, rendezvous.q_step
+        for place, hook in zip(_HOOKS, (rendezvous.collect, rendezvous.q_step,
+                                        rendezvous.critic_fit)):
+            place.hook = hook
         try:
             out[i] = experiment.run_spec(specs[i], criteria)
         except Exception as e:  # noqa: BLE001 - reported per run by the caller
             out[i] = e
         finally:
-            core._ROLLOUT.hook = fast_sdqn._BATCH.hook = None
+            for place in _HOOKS:
+                place.hook = None
             rendezvous.leave()
 
     t0 = time.perf_counter()
