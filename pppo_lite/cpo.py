@@ -247,15 +247,15 @@ def solve_dual(g, b, c: float, delta: float, H) -> CPOStep:
 
 def solve_dual_hvp(g: torch.Tensor, b: torch.Tensor, c: float, delta: float,
                    hvp: Callable[[torch.Tensor], torch.Tensor], cg_iters: int = 10,
-                   cg_tol: float = 1e-10) -> CPOStep:
+                   cg_tol: float = 1e-10, cg: Callable = core.conjugate_gradient) -> CPOStep:
     """Return the solution of Eq. (CPO-1) from products v -> H v (steps 4-5): the closed form with
-    H^{-1} g, H^{-1} b by conjugate gradient, ``cg_iters`` steps at most (exact at n steps)."""
+    H^{-1} g, H^{-1} b by conjugate gradient (``cg``), ``cg_iters`` steps at most (exact at n
+    steps)."""
     core.check_trust_region_problem(g, b, c, delta)
     if not isinstance(g, torch.Tensor):
         raise TypeError("solve_dual_hvp works on torch tensors")
-    v = core.conjugate_gradient(hvp, g, iters=cg_iters, tol=cg_tol)
-    w = core.conjugate_gradient(hvp, b, iters=cg_iters, tol=cg_tol) if bool((b != 0).any()) \
-        else torch.zeros_like(b)
+    v = cg(hvp, g, iters=cg_iters, tol=cg_tol)
+    w = cg(hvp, b, iters=cg_iters, tol=cg_tol) if bool((b != 0).any()) else torch.zeros_like(b)
     return assemble_step(g, b, v, w, float(c), float(delta))
 
 
@@ -349,7 +349,8 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     core.check_finite("reward gradient g", g, iteration)
     core.check_finite("cost gradient b", b, iteration)
     fvp = impl.fisher_product(policy, core.fisher_states(obs, fisher_subsample), damping)
-    sol = solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters)   # steps 4-5
+    sol = solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters,   # steps 4-5
+                         cg=impl.conjugate_gradient)
     x = sol.step
     kl_model = 0.5 * float(x @ fvp(x))               # before the graph's weights move
     r0, c0 = float(surr_rew.detach()), float(surr_cost.detach())

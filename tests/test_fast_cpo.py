@@ -113,6 +113,31 @@ def test_fast_fisher_product_matches_the_double_backprop_reference(n_act, fisher
         torch.testing.assert_close(fast(v), ref(v), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fast_conjugate_gradient_matches_the_reference(dtype, fisher_form):
+    # With H formed, the reference's iterations in numpy (equal to rounding: to 1e-4 of the
+    # largest entry in float32 after 10 iterations, the condition number amplifying it; in
+    # float64 the residual reaches 1e-12 within 6, and the last steps move x by ~1e-9 of it);
+    # with products through J, the reference itself, bit for bit.
+    gen = torch.Generator().manual_seed(4)
+    policy = core.CategoricalPolicy(core.mlp([4, 10, 2], "sigmoid", "truncated_normal",
+                                             gen)).to(dtype)
+    obs = torch.randn(500, 4, generator=gen, dtype=dtype)
+    fvp = fast_cpo.fisher_product(policy, obs, 0.01)
+    assert isinstance(fvp, fast_cpo.FormedFisher) == (fisher_form == "H formed")
+    for iters in (1, 3, 10):
+        rhs = torch.randn(72, generator=gen, dtype=dtype)
+        got, want = (cg(fvp, rhs, iters) for cg in (fast_cpo.conjugate_gradient,
+                                                     core.conjugate_gradient))
+        if fisher_form == "H formed":
+            tol = 1e-4 if dtype == torch.float32 else 1e-8
+            torch.testing.assert_close(got, want, rtol=tol, atol=tol * float(want.abs().max()))
+        else:
+            assert torch.equal(got, want)
+    with pytest.raises(ValueError, match="iters"):
+        fast_cpo.conjugate_gradient(fvp, rhs, 0)
+
+
 def test_fast_fisher_product_is_the_reference_where_the_jacobian_does_not_apply(monkeypatch):
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(30, 4, generator=gen)

@@ -8,6 +8,7 @@ these; the notebooks show the references.
 fast                          reference                                   equal to
 ============================  ==========================================  =====================
 :func:`fisher_product`        :func:`pppo_lite.core.fisher_product`       float rounding (~1e-6)
+:func:`conjugate_gradient`    :func:`pppo_lite.core.conjugate_gradient`   float rounding
 :class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
 :func:`reward_and_cost_gae`   :func:`pppo_lite.core.reward_and_cost_gae`  bit for bit
 :func:`dist_and_logp`         :func:`pppo_lite.core.dist_and_logp`        bit for bit
@@ -38,7 +39,8 @@ from pppo_lite.fast.nets import ACTIVATION_GRADS
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
            "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae",
-           "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX", "fit_together", "minibatch_rows"]
+           "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX", "fit_together", "minibatch_rows",
+           "FormedFisher", "conjugate_gradient"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,7 +172,7 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
             full[net_at.unsqueeze(1), net_at] = h
             full[range(sigma_at, sigma_at + k), range(sigma_at, sigma_at + k)] = 2.0
             h = full
-        return lambda v: h @ (v := check(v)) + damping * v
+        return FormedFisher(h, damping, check)
 
     def fvp(v: torch.Tensor) -> torch.Tensor:
         v = check(v)
@@ -192,6 +194,50 @@ EXPLICIT_FISHER_MAX = 256
 """Network parameters up to which :func:`fisher_vector_product_jacobian` forms H (n x n) once
 and each product is H v: for the report's 72 parameters forming H costs about what two products
 through J do, and conjugate gradient takes 20."""
+
+
+class FormedFisher:
+    """v -> (H + damping I) v with the matrix formed, ``matrix`` (n, n) and ``matrix_np`` (its
+    numpy view); :func:`conjugate_gradient` solves with it in numpy."""
+
+    def __init__(self, h: torch.Tensor, damping: float, check: Callable):
+        self.matrix = h.clone()
+        self.matrix.diagonal().add_(damping)
+        self.matrix_np = self.matrix.numpy()
+        self._check = check
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        return self.matrix @ self._check(v)
+
+
+def conjugate_gradient(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor,
+                       iters: int = 10, tol: float = 1e-10) -> torch.Tensor:
+    """Drop-in for :func:`pppo_lite.core.conjugate_gradient`: the same iterations in numpy when
+    ``matvec`` is a :class:`FormedFisher` of ``b``'s dtype (each step a dozen operations on
+    vectors of the policy's size, where torch's per-call cost is most of the time); the
+    reference otherwise."""
+    a = getattr(matvec, "matrix_np", None)
+    if a is None or b.dtype != matvec.matrix.dtype or b.shape != (a.shape[0],):
+        return core.conjugate_gradient(matvec, b, iters, tol)
+    if not (isinstance(iters, (int, np.integer)) and iters >= 1):
+        raise ValueError(f"iters must be a positive integer, got {iters!r}")
+    r = b.detach().numpy().copy()
+    x, p = np.zeros_like(r), r.copy()
+    rr = r @ r
+    for _ in range(iters):
+        if rr <= tol:
+            break
+        ap = a @ p
+        pap = p @ ap
+        if not pap > 0:
+            break
+        alpha = rr / pap
+        x = x + alpha * p
+        r = r - alpha * ap
+        rr_new = r @ r
+        p = r + (rr_new / rr) * p
+        rr = rr_new
+    return torch.from_numpy(x)
 
 
 def _explicit_fisher(jac: torch.Tensor, probs: torch.Tensor | None, inv_var: torch.Tensor | None,
