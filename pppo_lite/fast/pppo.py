@@ -17,7 +17,8 @@ fast                       reference                                   equal to
 
 The gradients come from the numpy forward and backward passes of :mod:`pppo_lite.fast.nets`
 (the report's network has 10 sigmoid units per layer, so torch's per-call overhead is most of an
-autograd step), the optimizers are torch's either way. The KL projection's Fisher-vector products
+autograd step), and the optimizers' steps (torch's Adam and SGD, their state kept in the
+optimizer) from :func:`pppo_lite.fast.optim.step`. The KL projection's Fisher-vector products
 are a forward-mode pass (J v) and a backward pass (J^T u) in numpy instead of a double
 backpropagation through torch. GAE over a batch of whole episodes is one
 matrix product instead of a Python loop over time. Only for finite actions, no entropy bonus and
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 
 from pppo_lite import core
+from pppo_lite.fast import optim
 from pppo_lite.fast.nets import (log_softmax, numpy_backprop_supported, numpy_backward,
                                  numpy_forward, numpy_forward_cached)
 
@@ -51,6 +53,7 @@ def supports(agent, cfg) -> bool:
 # ------------------------------------------------------------------------- one forward pass
 _MEMO = threading.local()     # per thread: fast.seeds trains several agents side by side
 _PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_VALUE_PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _policy_params(agent) -> list:
@@ -59,6 +62,14 @@ def _policy_params(agent) -> list:
     params = _PARAMS.get(agent)
     if params is None:
         params = _PARAMS[agent] = agent.policy_parameters()
+    return params
+
+
+def _value_params(agent) -> list:
+    """``agent.value_parameters()``, listed once per agent."""
+    params = _VALUE_PARAMS.get(agent)
+    if params is None:
+        params = _VALUE_PARAMS[agent] = agent.value_parameters()
     return params
 
 
@@ -142,11 +153,7 @@ def ppo_clip_steps(agent, policy_opt, data, cfg, iteration: int) -> tuple[float,
         fwd = _forward(agent, data)
         obj, g_logp, clip_info = clip_surrogate_grad(fwd[3], logp_old, adv, cfg.clip_eps)
         core.check_finite("PPO-clip loss", -obj, iteration)
-        grads = _logp_backward(fwd, -g_logp)
-        policy_opt.zero_grad(set_to_none=True)
-        for p, g in zip(_policy_params(agent), grads):
-            p.grad = torch.from_numpy(g)
-        policy_opt.step()
+        optim.step(policy_opt, _policy_params(agent), _logp_backward(fwd, -g_logp))
     return obj, clip_info
 
 
@@ -225,6 +232,7 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
         heads.append((agent.vc_head, data.cost_ret.numpy()))
     n = max(len(feat), 1)
     loss = math.nan
+    params = _value_params(agent)
     for _ in range(cfg.value_iters):
         loss = 0.0
         grads: dict[int, np.ndarray] = {}
@@ -235,11 +243,7 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
             head_grads = numpy_backward(cache, (2.0 / n) * err[:, None])
             grads.update((id(p), g) for p, g in zip(head.parameters(), head_grads))
         core.check_finite("value loss", loss, iteration)
-        value_opt.zero_grad(set_to_none=True)
-        for p in agent.value_parameters():
-            if id(p) in grads:
-                p.grad = torch.from_numpy(grads[id(p)])
-        value_opt.step()
+        optim.step(value_opt, params, [grads.get(id(p)) for p in params])
     return loss
 
 

@@ -1,5 +1,5 @@
 """Seeds batched: the runs of one configuration trained side by side, their episodes stepped in
-one vector env, sDQN's Q steps taken as one.
+one vector env, sDQN's Q steps and CPO's critic fits taken as one.
 
 Why: an episode-batch agent (PPPO, CPO, PPO-Lagrangian, the random agent) spends much of a run
 in :func:`pppo_lite.core.collect_episodes`, and there the cost of a step is the fixed cost of a
@@ -27,6 +27,9 @@ answers them all.
   by the run itself from its own buffer and generator; each run's env is stepped by its own
   thread as before. The runs' counts of Q steps differ a little (a step that autoresets a
   sub-env is no transition), so a meeting takes whatever steps the runs hand in.
+* CPO's critic fits (40 minibatch Adam steps of two small critics per iteration):
+  :func:`pppo_lite.fast.cpo.fit_together`, all runs' critics as one stack, each run's
+  minibatches drawn from its own generator.
 
 ``tests/test_fast_seeds.py`` holds the trained Histories equal to serial runs, bit for bit. The
 rest of each run's work takes turns under the GIL: no time is gained there, and none lost.
@@ -216,13 +219,13 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
 
 
 class Rendezvous:
-    """Where the threads of :func:`run_group` hand in their ``collect_episodes`` calls and sDQN's
-    Q steps (:class:`pppo_lite.fast.sdqn.QUpdate`).
+    """Where the threads of :func:`run_group` hand in their ``collect_episodes`` calls, sDQN's
+    Q steps (:class:`pppo_lite.fast.sdqn.QUpdate`) and CPO's critic fits.
 
     When every run still training has handed one in, the last to do so answers them all: the
     collections of stackable envs in one stacked env, the Q steps of one
     :meth:`~pppo_lite.fast.sdqn.QUpdate.key` in one :func:`~pppo_lite.fast.sdqn.q_steps` pass,
-    anything else one by one. A run's thread holds the baton (:meth:`enter`) whenever it
+    the critic fits by :func:`~pppo_lite.fast.cpo.fit_together`, anything else one by one. A run's thread holds the baton (:meth:`enter`) whenever it
     computes, and gives it up only while it waits for its answer, so the runs' other work takes
     turns instead of contending for the GIL (many short torch calls from several threads at
     once run several times slower)."""
