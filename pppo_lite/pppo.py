@@ -250,7 +250,8 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     time_left = None if agent.horizon is None else f32(1.0 - t / agent.horizon)
     with torch.no_grad():          # one pass over the states and their successors
         both = None if time_left is None else torch.cat([time_left, time_left - 1 / agent.horizon])
-        v_all, vc_all = agent.values(torch.cat([obs, f32(batch.next_obs[m])]), both)
+        values = fast_ops.values if cfg.fast else PPPOAgent.values
+        v_all, vc_all = values(agent, torch.cat([obs, f32(batch.next_obs[m])]), both)
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()

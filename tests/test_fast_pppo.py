@@ -8,6 +8,7 @@ import torch
 import pppo_lite
 from pppo_lite import core, pppo, pppo_extensions
 from pppo_lite.fast import pppo as fast_pppo
+from pppo_lite.networks import PPPOAgent
 from pppo_lite.ppo import clip_surrogate
 from pppo_lite.pppo import PPPOConfig, prepare_batch
 
@@ -54,6 +55,20 @@ def test_fast_steps_give_the_reference_iteration(cost_adv, projection, max_kl):
     box_agent = pppo.make_agent(env_box, PPPOConfig(env_id="pppo_lite/PointCircle-v0"), gen)
     assert not fast_pppo.supports(box_agent, PPPOConfig())
 
+
+
+@pytest.mark.parametrize("horizon, continuous", [(None, False), (200, False), (None, True)])
+def test_fast_values_match_the_agents_values(horizon, continuous):
+    gen = torch.Generator().manual_seed(8)
+    agent = PPPOAgent(4, 2, (10, 10), gen, continuous=continuous, horizon=horizon)
+    obs = torch.randn(300, 4, generator=gen)
+    time_left = None if horizon is None else torch.rand(300, generator=gen)
+    with torch.no_grad():
+        want = agent.values(obs, time_left)
+    got = fast_pppo.values(agent, obs, time_left)
+    for g, w in zip(got, want):
+        assert g.shape == w.shape == (300,)
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
 
 
 def test_episode_gae_equals_core_gae_on_whole_episodes_and_falls_back_otherwise():

@@ -13,6 +13,7 @@ fast                       reference                                   equal to
 :func:`kl_direction`       :func:`pppo_lite.pppo_extensions.kl_direction`  float32 rounding
 :func:`fit_critics`        :func:`pppo_lite.pppo.fit_critics`          float32 rounding
 :func:`episode_gae`        :func:`pppo_lite.pppo.episode_advantages`   float64 rounding
+:func:`values`             ``PPPOAgent.values``                        float32 rounding
 =========================  ==========================================  =======================
 
 The gradients come from the numpy forward and backward passes of :mod:`pppo_lite.fast.nets`
@@ -40,7 +41,7 @@ from pppo_lite.fast.nets import (log_softmax, numpy_backprop_supported, numpy_ba
                                  numpy_forward, numpy_forward_cached)
 
 __all__ = ["supports", "policy_at", "cost_grad", "ppo_clip_steps", "step_kl", "kl_direction",
-           "fisher_product", "fit_critics", "episode_gae", "clip_surrogate_grad"]
+           "fisher_product", "fit_critics", "episode_gae", "clip_surrogate_grad", "values"]
 
 
 def supports(agent, cfg) -> bool:
@@ -245,6 +246,18 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
         core.check_finite("value loss", loss, iteration)
         optim.step(value_opt, params, [grads.get(id(p)) for p in params])
     return loss
+
+
+def values(agent, obs: torch.Tensor, time_left: torch.Tensor | None = None
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``agent.values(obs, time_left)`` (V(s), V_C(s)), detached, by numpy passes of the shared
+    layers and the heads (:func:`pppo_lite.fast.nets.numpy_forward`, which leaves layers it
+    cannot read to torch)."""
+    feat = numpy_forward(agent.shared, obs.numpy())
+    if agent.horizon is not None:            # the remaining time, as PPPOAgent.critic_features
+        feat = np.concatenate([feat, time_left.numpy()[:, None].astype(feat.dtype)], 1)
+    return (torch.from_numpy(numpy_forward(agent.v_head, feat)[:, 0]),
+            torch.from_numpy(numpy_forward(agent.vc_head, feat)[:, 0]))
 
 
 # ------------------------------------------------------------------------- GAE as a product
