@@ -123,6 +123,23 @@ def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives():
     assert [r.integers(1 << 30) for r in rngs_a] == [r.integers(1 << 30) for r in rngs_b]
 
 
+def test_a_stacked_run_whose_episodes_outlast_its_step_limit_gets_the_references_error():
+    envs = [pppo_lite.make_vec("CartPoleLeft-v0", 4) for _ in range(2)]
+    gens = [core.make_generators(s) for s in range(2)]
+    actors = [core.PolicyActor(core.make_policy(envs[0].single_observation_space,
+                                                envs[0].single_action_space, (10,), "sigmoid",
+                                                "lecun_normal", g), r) for r, g in gens]
+    with pytest.raises(RuntimeError, match="still running after 3 steps") as want:
+        core.collect_episodes(envs[0], actors[0], core.make_generators(0)[0], max_steps=3)
+    gens = [core.make_generators(s) for s in range(2)]
+    actors = [core.PolicyActor(a.policy, r) for a, (r, _) in zip(actors, gens)]
+    got = fast_seeds._collect_stacked(fast_seeds._StackedCartPole(envs[0], 2),
+                                      [(envs[0], actors[0], gens[0][0], 3),
+                                       (envs[1], actors[1], gens[1][0], 100_000)])
+    assert isinstance(got[0], RuntimeError) and str(got[0]) == str(want.value)
+    assert isinstance(got[1], core.Batch) and got[1].valid.shape[0] > 3     # the other goes on
+
+
 def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     five = ex.plan("pppo", range(5), iterations=3)
     ten = five + ex.plan("pppo", range(5), iterations=3, projection="kl")
