@@ -250,8 +250,9 @@ def prepare_batch(agent: PPPOAgent, batch: core.Batch, gamma: float, cfg: PPPOCo
     time_left = None if agent.horizon is None else f32(1.0 - t / agent.horizon)
     with torch.no_grad():          # one pass over the states and their successors
         both = None if time_left is None else torch.cat([time_left, time_left - 1 / agent.horizon])
-        values = fast_ops.values if cfg.fast else PPPOAgent.values
-        v_all, vc_all = values(agent, torch.cat([obs, f32(batch.next_obs[m])]), both)
+        states = torch.cat([obs, f32(batch.next_obs[m])])
+        v_all, vc_all = (fast_ops.values(agent, states, both) if cfg.fast
+                         else agent.values(states, both))
     v, nv, vc, nvc = (np.zeros(m.shape) for _ in range(4))
     v[m], nv[m] = v_all[:n].double().numpy(), v_all[n:].double().numpy()
     vc[m], nvc[m] = vc_all[:n].double().numpy(), vc_all[n:].double().numpy()

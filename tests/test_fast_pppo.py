@@ -69,6 +69,9 @@ def test_fast_values_match_the_agents_values(horizon, continuous):
     for g, w in zip(got, want):
         assert g.shape == w.shape == (300,)
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+    agent.values = lambda o, t=None: (o[:, 0], o[:, 1])      # critics of the caller's own
+    assert all(torch.equal(g, w) for g, w in zip(fast_pppo.values(agent, obs, time_left),
+                                                 (obs[:, 0], obs[:, 1])))
 
 
 def test_episode_gae_equals_core_gae_on_whole_episodes_and_falls_back_otherwise():

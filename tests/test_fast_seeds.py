@@ -99,16 +99,31 @@ def test_runs_that_end_at_different_times_or_cannot_be_stacked_are_still_their_o
     assert isinstance(out[0], dict) and isinstance(out[1], Exception)
 
 
-def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives():
-    # the valid transitions and episode statistics of each run, against the reference
+@pytest.mark.parametrize("bit_generator", ["PCG64", "MT19937"])
+def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives(bit_generator,
+                                                                          monkeypatch):
+    # the valid transitions and episode statistics of each run, against the reference, and each
+    # generator left where the reference leaves it: PCG64 (NumPy's default) draws a whole
+    # collection's uniforms at once and is put back, any other generator draws step by step
     envs = [pppo_lite.make_vec("CartPoleLeft-v0", 7) for _ in range(3)]
-    rngs_a = [core.make_generators(s)[0] for s in range(3)]
-    rngs_b = [core.make_generators(s)[0] for s in range(3)]
+    if bit_generator == "PCG64":
+        rngs_a = [core.make_generators(s)[0] for s in range(3)]
+        rngs_b = [core.make_generators(s)[0] for s in range(3)]
+    else:
+        rngs_a, rngs_b = ([np.random.Generator(np.random.MT19937(s)) for s in range(3)]
+                          for _ in range(2))
     gens = [core.make_generators(s)[1] for s in range(3)]
     policies = [core.make_policy(envs[0].single_observation_space, envs[0].single_action_space,
                                  (10, 10), "sigmoid", "lecun_normal", g) for g in gens]
     want = [core.collect_episodes(e, core.PolicyActor(p, r), r)
             for e, p, r in zip(envs, policies, rngs_a)]
+    blocks, start = [], fast_seeds._StackedPolicy.start
+
+    def recording(self, *args):
+        start(self, *args)
+        blocks.append(self._block is not None)
+
+    monkeypatch.setattr(fast_seeds._StackedPolicy, "start", recording)
     stack = fast_seeds._StackedCartPole(envs[0], 3)
     got = fast_seeds._collect_stacked(stack, [(e, core.PolicyActor(p, r), r, 100_000)
                                               for e, p, r in zip(envs, policies, rngs_b)])
@@ -121,6 +136,7 @@ def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives():
         for name in ("ep_return", "ep_cost", "ep_disc_return", "ep_disc_cost", "ep_length"):
             assert np.array_equal(getattr(g, name), getattr(w, name)), name
     assert [r.integers(1 << 30) for r in rngs_a] == [r.integers(1 << 30) for r in rngs_b]
+    assert blocks == [bit_generator == "PCG64"]
 
 
 def test_a_stacked_run_whose_episodes_outlast_its_step_limit_gets_the_references_error():

@@ -32,8 +32,9 @@ most of those calls.
   episodes stepped as one vector env with one stacked policy forward (what
   :func:`pppo_lite.core.collect_episodes` gives each run alone, bit for bit), sDQN's Q steps as
   one stacked pass over every run's networks (:func:`pppo_lite.fast.sdqn.q_steps`, each run's
-  step alone, bit for bit), CPO's critic fits as one (:func:`pppo_lite.fast.cpo.fit_together`); the process and Ray backends of :func:`pppo_lite.experiment.run_all`
-  run such groups as one task.
+  step alone, bit for bit), CPO's critic fits as one (:func:`pppo_lite.fast.cpo.fit_together`);
+  the process and Ray backends of :func:`pppo_lite.experiment.run_all` run such groups as one
+  task.
 """
 from pppo_lite.fast.nets import (numpy_backprop_supported, numpy_backward, numpy_forward,
                                  numpy_forward_cached, sample_categorical)

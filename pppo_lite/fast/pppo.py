@@ -37,6 +37,7 @@ import torch
 
 from pppo_lite import core
 from pppo_lite.fast import optim
+from pppo_lite.networks import PPPOAgent
 from pppo_lite.fast.nets import (log_softmax, numpy_backprop_supported, numpy_backward,
                                  numpy_forward, numpy_forward_cached)
 
@@ -252,7 +253,10 @@ def values(agent, obs: torch.Tensor, time_left: torch.Tensor | None = None
            ) -> tuple[torch.Tensor, torch.Tensor]:
     """``agent.values(obs, time_left)`` (V(s), V_C(s)), detached, by numpy passes of the shared
     layers and the heads (:func:`pppo_lite.fast.nets.numpy_forward`, which leaves layers it
-    cannot read to torch)."""
+    cannot read to torch); an agent whose ``values`` is not PPPOAgent's own (a subclass's, or
+    one set on the instance, as a test holding the critics fixed does) gets its own called."""
+    if type(agent).values is not PPPOAgent.values or "values" in vars(agent):
+        return agent.values(obs, time_left)
     feat = numpy_forward(agent.shared, obs.numpy())
     if agent.horizon is not None:            # the remaining time, as PPPOAgent.critic_features
         feat = np.concatenate([feat, time_left.numpy()[:, None].astype(feat.dtype)], 1)

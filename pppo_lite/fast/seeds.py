@@ -108,9 +108,10 @@ class _StackedCartPole:
 
 
 def _stacked_policy(actors: Sequence):
-    """Return ``act(obs (k, n, obs_dim), live) -> (actions (k n,), log-probabilities (k n,))``
-    taking every run's :class:`pppo_lite.core.PolicyActor` step in one numpy pass, or None where
-    the actors are not all two-action softmax policies of one numpy-evaluable shape.
+    """Return ``act(obs (k, n, obs_dim), live, t) -> (actions (k n,), log-probabilities (k n,))``
+    (a :class:`_StackedPolicy`) taking every run's :class:`pppo_lite.core.PolicyActor` step in
+    one numpy pass, or None where the actors are not all two-action softmax policies of one
+    numpy-evaluable shape.
 
     The logits are the layers of :func:`pppo_lite.fast.numpy_forward` with the k runs' weights
     stacked on a leading axis (a stacked matrix product is the same product per run: numpy hands
@@ -142,28 +143,65 @@ def _stacked_policy(actors: Sequence):
             return None
     if layers[-1][0].shape[2] != 2:
         return None
-    rngs = [a.rng for a in actors]
+    return _StackedPolicy(layers, [a.rng for a in actors])
 
-    def act(obs: np.ndarray, live: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+
+class _StackedPolicy:
+    """The stacked step of :func:`_stacked_policy`: ``act(obs, live, t)`` at step ``t`` of a
+    collection begun by :meth:`start` and ended by :meth:`finish`.
+
+    Each run's uniforms are one ``rng.random(n)`` per step while it is live. A PCG64 generator
+    (NumPy's default) draws each double from one 64-bit output, so the draws of a whole
+    collection are ``rng.random((steps, n))`` taken at the start; :meth:`finish` then puts each
+    generator where the per-step draws would have left it (the start state advanced by the
+    doubles the run used, with its buffered 32-bit half kept, which doubles do not touch).
+    Other generators draw step by step."""
+
+    def __init__(self, layers: list, rngs: list):
+        self.layers, self.rngs = layers, rngs
+        self._block = self._states = None
+
+    def start(self, n: int, steps: int) -> None:
+        """A collection of at most ``steps`` steps of ``n`` sub-envs per run begins."""
+        self._block = self._states = None
+        if all(type(r.bit_generator) is np.random.PCG64 for r in self.rngs):
+            self._states = [r.bit_generator.state for r in self.rngs]
+            self._block = np.stack([r.random((steps, n)) for r in self.rngs], axis=1)
+
+    def finish(self, used: Sequence[int]) -> None:
+        """The collection has ended; run i drew its uniforms for ``used[i]`` steps."""
+        if self._block is not None:
+            n = self._block.shape[2]
+            for rng, state, steps in zip(self.rngs, self._states, used):
+                bg = rng.bit_generator
+                bg.state = state
+                bg.advance(steps * n)
+                now = bg.state
+                now["has_uint32"], now["uinteger"] = state["has_uint32"], state["uinteger"]
+                bg.state = now
+        self._block = self._states = None
+
+    def __call__(self, obs: np.ndarray, live: Sequence[int], t: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
         x = np.asarray(obs, dtype=np.float32)
-        for layer in layers:
+        for layer in self.layers:
             if isinstance(layer, tuple):
                 x = np.matmul(x, layer[0])
                 if layer[1] is not None:
                     x += layer[1]
             else:
                 x = layer(x)
-
-        def uniforms(total):
-            u = np.full(total.shape, 0.5)
-            for i in live:
-                u[i] = rngs[i].random(total.shape[1])
-            return u
-
+        if self._block is not None:         # the rows of runs not live are recorded by none
+            block = self._block[t]
+            uniforms = lambda total: block  # noqa: E731
+        else:
+            def uniforms(total):
+                u = np.full(total.shape, 0.5)
+                for i in live:
+                    u[i] = self.rngs[i].random(total.shape[1])
+                return u
         a, logp = nets.sample_two_actions(x.astype(np.float64), uniforms)
         return a.reshape(-1), logp.reshape(-1)
-
-    return act
 
 
 def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
@@ -180,13 +218,17 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
     big_obs = np.concatenate(obs)
     running = np.ones(k * n, dtype=bool)
     rows = core.EpisodeSteps()
-    length = [0] * k                            # the steps each run's batch has
+    length = [0] * k                            # the steps each run's batch has (was live)
     out: list = [None] * k
     live = list(range(k))
     pad = None                                  # (action, logp) of runs whose episodes all ended
-    for t in range(max(a[3] for a in asks)):
+    # every sub-env's first episode ends within the time limit of the stacked env
+    last = min(max(a[3] for a in asks), stack.env.env.max_episode_steps)
+    if stacked_act is not None:
+        stacked_act.start(n, last)
+    for t in range(last):
         if stacked_act is not None:
-            act, logp = stacked_act(big_obs.reshape(k, n, -1), live)
+            act, logp = stacked_act(big_obs.reshape(k, n, -1), live, t)
         else:
             acted = {i: asks[i][1](big_obs[i * n:(i + 1) * n]) for i in live}
             if pad is None:
@@ -206,9 +248,14 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
             elif t + 1 >= asks[i][3]:
                 out[i] = RuntimeError(f"collect_episodes: episodes still running after "
                                       f"{asks[i][3]} steps; does the env have a time limit?")
+                length[i] = t + 1
                 live.remove(i)
         if not live:
             break
+    for i in live:                              # (the time limit ends every episode before)
+        out[i], length[i] = RuntimeError(f"episodes still running after {last} steps"), last
+    if stacked_act is not None:
+        stacked_act.finish(length)
     arrays = [np.stack([np.asarray(x) for x in row]) for row in rows.rows]
     for i in range(k):
         if out[i] is None:
@@ -225,10 +272,10 @@ class Rendezvous:
     When every run still training has handed one in, the last to do so answers them all: the
     collections of stackable envs in one stacked env, the Q steps of one
     :meth:`~pppo_lite.fast.sdqn.QUpdate.key` in one :func:`~pppo_lite.fast.sdqn.q_steps` pass,
-    the critic fits by :func:`~pppo_lite.fast.cpo.fit_together`, anything else one by one. A run's thread holds the baton (:meth:`enter`) whenever it
-    computes, and gives it up only while it waits for its answer, so the runs' other work takes
-    turns instead of contending for the GIL (many short torch calls from several threads at
-    once run several times slower)."""
+    the critic fits by :func:`~pppo_lite.fast.cpo.fit_together`, anything else one by one. A
+    run's thread holds the baton (:meth:`enter`) whenever it computes, and gives it up only while
+    it waits for its answer, so the runs' other work takes turns instead of contending for the
+    GIL (many short torch calls from several threads at once run several times slower)."""
 
     def __init__(self, n_runs: int):
         self.baton = threading.Lock()
