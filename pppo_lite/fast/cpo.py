@@ -192,8 +192,9 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
 
 EXPLICIT_FISHER_MAX = 256
 """Network parameters up to which :func:`fisher_vector_product_jacobian` forms H (n x n) once
-and each product is H v: for the report's 72 parameters forming H costs about what two products
-through J do, and conjugate gradient takes 20."""
+and each product is H v: for the report's 72 parameters on a 1000-state batch, forming H from
+the logits' difference took about what five products through J take (0.26 against 0.05 ms each,
+measured on this project's 2-core host), and conjugate gradient takes up to 20 products."""
 
 
 class FormedFisher:
@@ -474,13 +475,16 @@ class StackedCritics:
                 self._adam_step()
         else:
             rows = minibatch_rows(obs.shape[0], iters, minibatch, rng)
-            obs_mb, z_mb = obs[rows], z[:, rows]                # (iters, mb, d), (K, iters, mb)
-            for step in range(iters):
-                loss = self.loss_and_grad(obs_mb[step], z_mb[:, step])
-                if step == 0:
-                    core.check_finite("value loss", loss, iteration)
-                self._adam_step()
+            self._minibatch_steps(obs[rows], z[:, rows], iteration)
         return self._final_loss(obs, z, new_scale, iteration)
+
+    def _minibatch_steps(self, obs_mb: np.ndarray, z_mb: np.ndarray, iteration: int) -> None:
+        """One Adam step per minibatch: ``obs_mb`` (iters, mb, d), ``z_mb`` (K, iters, mb)."""
+        for step in range(obs_mb.shape[0]):
+            loss = self.loss_and_grad(obs_mb[step], z_mb[:, step])
+            if step == 0:
+                core.check_finite("value loss", loss, iteration)
+            self._adam_step()
 
     def _standardise(self, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Set loc and scale to the targets' mean and standard deviation, rescaling the last
@@ -568,7 +572,8 @@ def fit_together(asks: list) -> list:
     critics (each run's minibatches drawn from its own ``rng``, as :meth:`StackedCritics.fit`
     draws them; each critic's loss, gradient and Adam state only involve its own slice, and a
     stacked product is the same product per slice), so each run ends with the critics and
-    losses its own fit gives, bit for bit (``tests/test_fast_seeds.py``). Others fit alone."""
+    losses its own fit gives, bit for bit (``tests/test_fast_cpo.py``,
+    ``tests/test_fast_seeds.py``). Others fit alone."""
     out: list = [None] * len(asks)
     groups: dict = {}
     with np.errstate(over="ignore", invalid="ignore"):
@@ -597,7 +602,7 @@ def _fit_jointly(members: list, iters: int, out: list) -> None:
     the reference raises there, and the others start over without it."""
     if len(members) == 1:
         i, critics, obs, z, new_scale, obs_mb, z_mb, iteration = members[0]
-        out[i] = _outcome(_fit_alone, critics, obs, z, new_scale, obs_mb, z_mb, iters, iteration)
+        out[i] = _outcome(_fit_alone, critics, obs, z, new_scale, obs_mb, z_mb, iteration)
         return
     joined = StackedCritics._joined([m[1] for m in members])
     k = members[0][1].n_critics
@@ -621,12 +626,8 @@ def _fit_jointly(members: list, iters: int, out: list) -> None:
         out[i] = _outcome(critics._final_loss, obs, z_j, new_scale, iteration)
 
 
-def _fit_alone(critics, obs, z, new_scale, obs_mb, z_mb, iters, iteration):
-    for step in range(iters):
-        loss = critics.loss_and_grad(obs_mb[step], z_mb[:, step])
-        if step == 0:
-            core.check_finite("value loss", loss, iteration)
-        critics._adam_step()
+def _fit_alone(critics, obs, z, new_scale, obs_mb, z_mb, iteration):
+    critics._minibatch_steps(obs_mb, z_mb, iteration)
     return critics._final_loss(obs, z, new_scale, iteration)
 
 
