@@ -82,3 +82,16 @@ def test_params_must_be_the_optimizers_own():
     assert torch.equal(params[2], before[2])               # not in it: left alone
     np.testing.assert_allclose(params[0].detach().numpy(),
                                before[0].numpy() - 0.1 * grads[0][0], rtol=1e-6)
+
+
+def test_a_parameter_given_new_storage_is_stepped_in_its_new_storage():
+    net, grads = _problem(3)
+    params = list(net.parameters())
+    opt = torch.optim.SGD(params, lr=0.1)
+    optim.step(opt, params, grads[0])
+    with torch.no_grad():
+        params[0].data = params[0].detach().clone()          # as .to() or a user's code may do
+    before = params[0].detach().clone()
+    optim.step(opt, params, grads[1])
+    np.testing.assert_allclose(params[0].detach().numpy(), before.numpy() - 0.1 * grads[1][0],
+                               rtol=1e-6)

@@ -28,8 +28,9 @@ _PLANS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 def _plan(opt, params: Sequence[torch.Tensor]):
     """The numpy views :func:`step` updates for ``opt`` over ``params``, or None where it hands
     the step to torch."""
+    key = [(id(p), p.data_ptr()) for p in params]      # a parameter given new storage: new views
     entry = _PLANS.get(opt)
-    if entry is not None and entry[0] == [id(p) for p in params]:
+    if entry is not None and entry[0] == key:
         return entry[1]
     plan = None
     groups = opt.param_groups
@@ -44,7 +45,7 @@ def _plan(opt, params: Sequence[torch.Tensor]):
                                                   or g["weight_decay"] or g["nesterov"]
                                                   or g["maximize"] or g.get("differentiable")):
             plan = ("sgd", [p.detach().numpy() for p in params])
-    _PLANS[opt] = ([id(p) for p in params], plan)
+    _PLANS[opt] = (key, plan)
     return plan
 
 
