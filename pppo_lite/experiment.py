@@ -895,16 +895,27 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     (:data:`~pppo_lite.fast.seeds.STEP_BATCHED_ALGOS`: sDQN's Q steps, not its env steps) gains
     less from a larger group than from the workers sharing its seeds: its groups are split
     over the workers too. So are every configuration's when there are few configurations and
-    they do not deal out evenly (Figure 3's three agents on two workers): whole groups would
-    leave a worker idle for up to a group's length at the end. Tasks keep the order of their
-    first run."""
+    their whole groups do not deal out evenly (three learning agents on two workers): whole
+    groups would leave a worker idle for up to a group's length at the end. "Evenly": dealt
+    largest first to the least loaded worker, each run weighing one (the random agent's
+    :data:`~pppo_lite.fast.seeds.RUN_WEIGHT`), no worker gets more than 15% over the mean; so
+    Figure 3's CPO, PPPO and random groups stay whole (CPO on one worker, PPPO and the random
+    agent on the other). Tasks keep the order of their first run."""
     workers = max(workers, 1)
     size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / workers)))
     per_config = collections.Counter(spec.group_id for spec in todo)
     episode_configs = {spec.group_id for spec in todo if size > 1
                        and spec.algo not in fast_seeds.STEP_BATCHED_ALGOS
                        and fast_seeds.batchable(spec)}
-    split_all = len(episode_configs) % workers != 0 and len(episode_configs) < 4 * workers
+    split_all = False
+    if 0 < len(episode_configs) < 4 * workers:
+        weight = {spec.group_id: fast_seeds.RUN_WEIGHT.get(spec.algo, 1.0) for spec in todo}
+        groups = sorted((min(size, per_config[g] - lo) * weight[g] for g in episode_configs
+                         for lo in range(0, per_config[g], size)), reverse=True)
+        loads = [0.0] * workers
+        for w in groups:
+            loads[loads.index(min(loads))] += w
+        split_all = max(loads) > 1.15 * sum(loads) / workers
     tasks: list[list[RunSpec]] = []
     open_task: dict[str, list[RunSpec]] = {}
     for spec in todo:

@@ -231,7 +231,7 @@ def test_a_failing_run_is_reported_and_the_others_are_saved(tmp_path):
 
 def test_ray_backend_on_a_local_instance(tmp_path):
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'pppo_lite[ray]')")
-    specs = (ex.plan("random", [0, 1], iterations=3) + ex.plan("lagrangian", [0, 1], iterations=2)
+    specs = (ex.plan("pppo", [0, 1], iterations=3) + ex.plan("lagrangian", [0, 1], iterations=2)
              + ex.plan("ppo", [0], iterations=2))
     assert [len(t) for t in ex.batch_groups(specs, 2)] == [2, 2, 1]   # the seeds batched
     on_ray = ex.run_all(specs, tmp_path / "ray", backend="ray", workers=2)

@@ -47,7 +47,8 @@ from pppo_lite.fast import cpo as fast_cpo
 from pppo_lite.fast import nets
 from pppo_lite.fast import sdqn as fast_sdqn
 
-__all__ = ["BATCHED_ALGOS", "STEP_BATCHED_ALGOS", "MAX_GROUP", "Rendezvous", "run_group",
+__all__ = ["BATCHED_ALGOS", "STEP_BATCHED_ALGOS", "MAX_GROUP", "RUN_WEIGHT", "Rendezvous",
+           "run_group",
            "stack_key", "batchable"]
 
 BATCHED_ALGOS = frozenset({"pppo", "cpo", "lagrangian", "random"})
@@ -61,6 +62,11 @@ config) are taken together on any env: their envs are stepped run by run."""
 
 MAX_GROUP = 5
 """At most this many runs per group: the report's 5 seeds of a configuration."""
+
+RUN_WEIGHT = {"random": 0.15}
+"""What a run of these agents costs beside one of a learning agent (1), for
+:func:`pppo_lite.experiment.batch_groups`' dealing of groups to workers: the random agent has no
+update (Figure 3 at the full budget: 4.1 s a run against CPO's 37.7 s and PPPO's 36.6 s)."""
 
 _PHYSICS = ("gravity", "masscart", "masspole", "total_mass", "length", "polemass_length",
             "force_mag", "tau", "kinematics_integrator", "theta_threshold_radians",
