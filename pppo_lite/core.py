@@ -894,18 +894,22 @@ def conjugate_gradient(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.
     ``matvec(v)`` computes A v; at most ``iters`` iterations, stopping when the squared
     residual falls below ``tol``, or when a search direction has no positive curvature
     (p^T A p <= 0, which happens for an undamped, singular Fisher matrix); the iterate reached
-    so far is returned then. Works in ``b``'s dtype.
+    so far is returned then. Works in ``b``'s dtype, on torch tensors (or on numpy arrays, for
+    :func:`pppo_lite.fast.cpo.conjugate_gradient`).
     """
     if not (isinstance(iters, (int, np.integer)) and iters >= 1):
         raise ValueError(f"iters must be a positive integer, got {iters!r}")
-    x = torch.zeros_like(b)
-    r = b.clone()
-    p = b.clone()
+    if isinstance(b, torch.Tensor):
+        x, r, p = torch.zeros_like(b), b.clone(), b.clone()
+    else:
+        x, r, p = np.zeros_like(b), b.copy(), b.copy()
     rr = r @ r
     for _ in range(iters):
         if rr <= tol:
             break
-        ap = matvec(p).to(b.dtype)
+        ap = matvec(p)
+        if isinstance(ap, torch.Tensor):
+            ap = ap.to(b.dtype)
         pap = p @ ap
         if not pap > 0:
             break

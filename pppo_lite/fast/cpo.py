@@ -213,32 +213,14 @@ class FormedFisher:
 
 def conjugate_gradient(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor,
                        iters: int = 10, tol: float = 1e-10) -> torch.Tensor:
-    """Drop-in for :func:`pppo_lite.core.conjugate_gradient`: the same iterations in numpy when
+    """Drop-in for :func:`pppo_lite.core.conjugate_gradient`: its iterations on numpy arrays when
     ``matvec`` is a :class:`FormedFisher` of ``b``'s dtype (each step a dozen operations on
     vectors of the policy's size, where torch's per-call cost is most of the time); the
     reference otherwise."""
     a = getattr(matvec, "matrix_np", None)
     if a is None or b.dtype != matvec.matrix.dtype or b.shape != (a.shape[0],):
         return core.conjugate_gradient(matvec, b, iters, tol)
-    if not (isinstance(iters, (int, np.integer)) and iters >= 1):
-        raise ValueError(f"iters must be a positive integer, got {iters!r}")
-    r = b.detach().numpy().copy()
-    x, p = np.zeros_like(r), r.copy()
-    rr = r @ r
-    for _ in range(iters):
-        if rr <= tol:
-            break
-        ap = a @ p
-        pap = p @ ap
-        if not pap > 0:
-            break
-        alpha = rr / pap
-        x = x + alpha * p
-        r = r - alpha * ap
-        rr_new = r @ r
-        p = r + (rr_new / rr) * p
-        rr = rr_new
-    return torch.from_numpy(x)
+    return torch.from_numpy(core.conjugate_gradient(a.__matmul__, b.detach().numpy(), iters, tol))
 
 
 def _explicit_fisher(jac: torch.Tensor, probs: torch.Tensor | None, inv_var: torch.Tensor | None,
