@@ -55,31 +55,25 @@ def supports(agent, cfg) -> bool:
 # ------------------------------------------------------------------------- one forward pass
 _MEMO = threading.local()     # per thread: fast.seeds trains several agents side by side
 _PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-_VALUE_PARAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _policy_params(agent) -> list:
-    """``agent.policy_parameters()``, listed once per agent (walking the modules on every call
-    costs more than the forward pass of the report's small network)."""
-    params = _PARAMS.get(agent)
-    if params is None:
-        params = _PARAMS[agent] = agent.policy_parameters()
-    return params
-
-
-def _value_params(agent) -> list:
-    """``agent.value_parameters()``, listed once per agent."""
-    params = _VALUE_PARAMS.get(agent)
-    if params is None:
-        params = _VALUE_PARAMS[agent] = agent.value_parameters()
-    return params
+def _params(agent, which: str) -> list:
+    """``agent.policy_parameters()`` or ``agent.value_parameters()`` (``which``), listed once per
+    agent (walking the modules on every call costs more than the forward pass of the report's
+    small network)."""
+    lists = _PARAMS.get(agent)
+    if lists is None:
+        lists = _PARAMS[agent] = {}
+    if which not in lists:
+        lists[which] = getattr(agent, which)()
+    return lists[which]
 
 
 def _forward(agent, data) -> tuple:
     """Return (obs, rows, act, log pi(a|s), pi(.|s), log pi(.|s), backward cache) at the current
     theta. One pass at theta_k serves g_C, pi_k and the first PPO step: it is remembered for this
     agent, batch and theta (compared by value: a fused Adam step does not bump ``_version``)."""
-    params = _policy_params(agent)
+    params = _params(agent, "policy_parameters")
     memo = getattr(_MEMO, "entry", None)
     if memo is not None and memo["agent"] is agent and memo["data"] is data \
             and all(torch.equal(a, p) for a, p in zip(memo["theta"], params)):
@@ -155,7 +149,7 @@ def ppo_clip_steps(agent, policy_opt, data, cfg, iteration: int) -> tuple[float,
         fwd = _forward(agent, data)
         obj, g_logp, clip_info = clip_surrogate_grad(fwd[3], logp_old, adv, cfg.clip_eps)
         core.check_finite("PPO-clip loss", -obj, iteration)
-        optim.step(policy_opt, _policy_params(agent), _logp_backward(fwd, -g_logp))
+        optim.step(policy_opt, _params(agent, "policy_parameters"), _logp_backward(fwd, -g_logp))
     return obj, clip_info
 
 
@@ -234,7 +228,7 @@ def fit_critics(agent, value_opt, data, cfg, iteration: int) -> float:
         heads.append((agent.vc_head, data.cost_ret.numpy()))
     n = max(len(feat), 1)
     loss = math.nan
-    params = _value_params(agent)
+    params = _params(agent, "value_parameters")
     for _ in range(cfg.value_iters):
         loss = 0.0
         grads: dict[int, np.ndarray] = {}
