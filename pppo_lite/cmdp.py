@@ -318,7 +318,22 @@ class ConstrainedVectorEnv(VectorWrapper):
             finite = self._refresh_zeros(next_obs, reward)
         if not finite:
             self._check_finite(reward, next_obs)
-        c = self.cost_fn(self._obs, actions, next_obs, info)
+        c = self.checked_cost(self.cost_fn(self._obs, actions, next_obs, info))
+        # (count_nonzero: a third of the time of .any() on a small array; np.where: never
+        # write into the cost_fn's array)
+        if np.count_nonzero(self._autoreset):
+            c = np.where(self._autoreset, 0.0, c)
+        info = dict(info)
+        info["cost"] = c
+        self._autoreset = terminated | truncated
+        self._obs = next_obs
+        self._steps += 1
+        return next_obs, reward, terminated, truncated, info
+
+    def checked_cost(self, c) -> np.ndarray:
+        """Return the cost function's value ``c`` at this step as a float64 array of shape
+        (num_envs,), or raise naming what is wrong with it (not numbers, a wrong shape, not
+        finite)."""
         if type(c) is not np.ndarray or c.dtype.kind not in "biuf":
             c = np.asarray(c)
             if c.dtype.kind not in "biuf":   # asarray(dtype=float64) would take "1.5" as 1.5
@@ -332,16 +347,7 @@ class ConstrainedVectorEnv(VectorWrapper):
             bad = np.flatnonzero(~np.isfinite(c))
             raise ValueError(f"cost function returned {c[bad].tolist()} for sub-envs "
                              f"{bad.tolist()} at step {self._steps}")
-        # (count_nonzero: a third of the time of .any() on a small array; np.where: never
-        # write into the cost_fn's array)
-        if np.count_nonzero(self._autoreset):
-            c = np.where(self._autoreset, 0.0, c)
-        info = dict(info)
-        info["cost"] = c
-        self._autoreset = terminated | truncated
-        self._obs = next_obs
-        self._steps += 1
-        return next_obs, reward, terminated, truncated, info
+        return c
 
     def _refresh_zeros(self, next_obs, reward) -> bool:
         """Make the zeros of the fast check like ``next_obs`` and ``reward`` and check with them;

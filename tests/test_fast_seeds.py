@@ -139,6 +139,44 @@ def test_stacked_collection_gives_each_run_the_batch_collect_episodes_gives(bit_
     assert blocks == [bit_generator == "PCG64"]
 
 
+@pytest.mark.parametrize("n,sutton_barto", [(6, False), (2, False), (6, True)])
+def test_the_stacked_cartpole_steps_each_first_episode_as_the_decorated_lean_env(n,
+                                                                               sutton_barto):
+    # 3 runs of n sub-envs against one decorated LeanCartPoleVectorEnv of 3 n from the same
+    # states: its numpy step (18 sub-envs) and its scalar loop (6), bit for bit on every step
+    # of a first episode; after an episode's end the stacked env restarts, the Lean env resets
+    kw = {"sutton_barto_reward": True} if sutton_barto else {}
+    envs = [pppo_lite.make_vec("CartPoleLeft-v0", n, **kw) for _ in range(3)]
+    obs = [e.reset(seed=s)[0] for s, e in enumerate(envs)]
+    stack = fast_seeds._StackedCartPole(envs[0], 3)
+    stack.start(envs, obs)
+    ref = pppo_lite.make_vec("CartPoleLeft-v0", 3 * n, **kw)
+    ref.reset(seed=0)
+    ref.env.state = np.concatenate([e.env.state for e in envs], axis=1)
+    ref._obs = np.concatenate(obs)
+    rng = np.random.default_rng(1)
+    first = np.ones(3 * n, dtype=bool)
+    steps = 0
+    while first.any():
+        a = rng.integers(0, 2, 3 * n)
+        if steps % 2:
+            a = a.astype(np.float64)           # float actions in {0, 1} are actions too
+        got, want = stack.step(a), ref.step(a)
+        for g, w in zip(got[:4], want[:4]):
+            assert g.dtype == w.dtype and np.array_equal(g[first], w[first])
+        assert np.array_equal(got[4]["cost"][first], want[4]["cost"][first])
+        first &= ~(want[2] | want[3])
+        assert np.array_equal(stack.state[:, first], ref.env.state[:, first])   # float64
+        steps += 1
+    assert 5 < steps < 200
+    with pytest.raises(ValueError, match="CartPole actions must be"):
+        stack.step(np.full(3 * n, 2))
+    stack.start(envs, obs)
+    stack.state[0, 1] = np.nan
+    with pytest.raises(ValueError, match=r"non-finite observation for sub-envs \[1\] at step 0"):
+        stack.step(np.zeros(3 * n, dtype=np.int64))
+
+
 def test_a_stacked_run_whose_episodes_outlast_its_step_limit_gets_the_references_error():
     envs = [pppo_lite.make_vec("CartPoleLeft-v0", 4) for _ in range(2)]
     gens = [core.make_generators(s) for s in range(2)]

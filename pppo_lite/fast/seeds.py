@@ -20,9 +20,10 @@ answers them all.
   observations and steps the stacked env once. Each run gets the Batch ``collect_episodes``
   would have given it: the same valid transitions, bit for bit. Only the entries after a
   sub-env's episode ended (``valid`` False, read by no loss) can differ, since the stacked env
-  autoresets those sub-envs from its own generator. Stacked here: Gymnasium's CartPole physics
-  (:class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`, the report's tasks) under the cost decorator;
-  requests for any other env are collected one by one by the reference.
+  restarts those sub-envs instead of resetting them. Stacked here: Gymnasium's CartPole physics
+  (:class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`'s numpy step, the report's tasks) under the
+  cost decorator, in fewer numpy calls (:class:`_StackedCartPole`); requests for any other env
+  are collected one by one by the reference.
 * sDQN's Q steps: :func:`pppo_lite.fast.sdqn.q_steps` on all of them, each run's minibatch drawn
   by the run itself from its own buffer and generator; each run's env is stepped by its own
   thread as before. The runs' counts of Q steps differ a little (a step that autoresets a
@@ -36,6 +37,7 @@ rest of each run's work takes turns under the GIL: no time is gained there, and 
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Sequence
@@ -80,12 +82,25 @@ def stack_key(env):
     if type(env) is not cmdp.ConstrainedVectorEnv or type(env.env) is not cmdp.LeanCartPoleVectorEnv:
         return None
     inner = env.env
+    if inner.kinematics_integrator != "euler":
+        return None
     return ("cartpole", env.num_envs, env.cost_fn, env.cost_limit, env.gamma, env.task_horizon,
             tuple(getattr(inner, name) for name in _PHYSICS))
 
 
 class _StackedCartPole:
-    """One ConstrainedVectorEnv over k x n CartPole sub-envs, started from k small envs' states."""
+    """The CartPole sub-envs of k runs (n each, all alike: :func:`stack_key`) as one env, for the
+    first episodes of one collection (:func:`_collect_stacked`).
+
+    ``step`` is :class:`pppo_lite.cmdp.LeanCartPoleVectorEnv`'s numpy step under the cost
+    decorator, the same IEEE operations in the same order on every sub-env (so a step of an
+    episode gives the same numbers bit for bit), in fewer numpy calls: the state's rows are
+    updated a pair at a time ((x, theta) from the velocities, then the velocities from the
+    accelerations), |x| > x_max stands for x < -x_max or x > x_max, and the time limit is one
+    count for all sub-envs (every episode begins at step 0). Nothing is autoreset: a sub-env
+    whose episode has ended restarts from the zero state (so its numbers stay finite) and its
+    later rows are read by no one (``valid`` False). Observations, rewards and costs are checked
+    as the decorator checks them, with its messages."""
 
     def __init__(self, template, k: int):
         inner = template.env
@@ -94,23 +109,61 @@ class _StackedCartPole:
                                          sutton_barto_reward=inner._sutton_barto_reward)
         for name in _PHYSICS:
             setattr(big, name, getattr(inner, name))
-        big.reset(seed=0)     # its generator only redraws sub-envs whose episode has ended
+        # the decorator of the stacked sub-envs: its checks and messages
         self.env = cmdp.ConstrainedVectorEnv(big, template.cost_fn, template.cost_limit,
                                              template.gamma, template.task_horizon)
+        self.num_envs = n = k * template.num_envs
+        self.max_episode_steps = inner.max_episode_steps
+        self._forces = np.array([-inner.force_mag, inner.force_mag])    # sign(a - 0.5) force
+        self._limits = np.array([[inner.x_threshold], [inner.theta_threshold_radians]])
+        self._ones = np.ones(n, dtype=np.float32)          # returned every step, written never
+        self._no, self._all = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+        self._zero_obs = np.zeros(4 * n, dtype=np.float32)
+        self.state = self._obs = None
+        self._t = 0
 
     def start(self, envs: Sequence, obs: Sequence[np.ndarray]) -> None:
-        """Continue from the small envs just reset: their states side by side."""
-        big = self.env.env
-        big.state = np.concatenate([e.env.state for e in envs], axis=1)
-        big.steps = np.concatenate([e.env.steps for e in envs])
-        big.prev_done = np.concatenate([e.env.prev_done for e in envs])
-        big.steps_beyond_terminated = None
-        self.env._obs = np.concatenate(obs)
-        self.env._autoreset = np.zeros(self.env.num_envs, dtype=bool)
-        self.env._steps = 0
+        """Continue from the small envs just reset (each at step 0): their states side by side."""
+        self.state = np.concatenate([e.env.state for e in envs], axis=1)
+        self._obs = np.concatenate(obs)
+        self._t = self.env._steps = 0
 
     def step(self, actions):
-        return self.env.step(actions)
+        big, n = self.env.env, self.num_envs
+        a = np.asarray(actions)
+        if a.shape == (n,) and a.dtype.kind in "iu" and not np.count_nonzero(a >> 1):
+            force = self._forces[a]                       # a in {0, 1}: exactly -fm, fm
+        elif a.shape == (n,) and np.all((a == 0) | (a == 1)):
+            force = np.where(a == 1, big.force_mag, -big.force_mag)
+        else:
+            raise ValueError(f"CartPole actions must be {n} values in {{0, 1}}, got {actions!r}")
+        s = self.state
+        theta_dot = s[3]
+        costheta, sintheta = np.cos(s[2]), np.sin(s[2])
+        temp = (force + big.polemass_length * np.square(theta_dot) * sintheta) / big.total_mass
+        acc = np.empty((2, n))                            # (xacc, thetaacc)
+        np.divide(big.gravity * sintheta - costheta * temp,
+                  big.length * (4.0 / 3.0 - big.masspole * np.square(costheta) / big.total_mass),
+                  out=acc[1])
+        np.subtract(temp, big.polemass_length * acc[1] * costheta / big.total_mass, out=acc[0])
+        new = np.empty_like(s)
+        np.add(s[0::2], big.tau * s[1::2], out=new[0::2])     # x, theta (Euler)
+        np.add(s[1::2], big.tau * acc, out=new[1::2])         # x_dot, theta_dot
+        over = np.abs(new[0::2]) > self._limits
+        terminated = over[0] | over[1]
+        self._t += 1
+        truncated = self._all if self._t >= self.max_episode_steps else self._no
+        reward = -terminated.astype(np.float32) if big._sutton_barto_reward else self._ones
+        next_obs = new.T.astype(np.float32)
+        if not math.isfinite(np.vdot(next_obs, self._zero_obs)):
+            self.env._check_finite(reward, next_obs)
+        cost = self.env.checked_cost(self.env.cost_fn(self._obs, a, next_obs, {}))
+        ended = terminated | truncated
+        if np.count_nonzero(ended):
+            new[:, ended] = 0.0
+        self.state, self._obs = new, next_obs
+        self.env._steps += 1
+        return next_obs, reward, terminated, truncated, {"cost": cost}
 
 
 def _stacked_policy(actors: Sequence):
@@ -229,7 +282,8 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
     live = list(range(k))
     pad = None                                  # (action, logp) of runs whose episodes all ended
     # every sub-env's first episode ends within the time limit of the stacked env
-    last = min(max(a[3] for a in asks), stack.env.env.max_episode_steps)
+    last = min(max(a[3] for a in asks), stack.max_episode_steps)
+    first_limit = min(a[3] for a in asks)
     if stacked_act is not None:
         stacked_act.start(n, last)
     for t in range(last):
@@ -244,18 +298,23 @@ def _collect_stacked(stack: _StackedCartPole, asks: list) -> list:
             logp = np.concatenate([np.asarray(acted[i][1], dtype=np.float64) if i in acted
                                    else pad[1] for i in range(k)])
         next_obs, rew, term, trunc, info = stack.step(act)
-        rows.add(big_obs, act, logp, rew, core._step_costs(info), next_obs, term, trunc, running)
-        running = running & ~(np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool))
+        rows.add(big_obs, act, logp, rew, info["cost"], next_obs, term, trunc, running)
         big_obs = next_obs
-        for i in list(live):
-            if not np.count_nonzero(running[i * n:(i + 1) * n]):
-                length[i] = t + 1
-                live.remove(i)
-            elif t + 1 >= asks[i][3]:
-                out[i] = RuntimeError(f"collect_episodes: episodes still running after "
-                                      f"{asks[i][3]} steps; does the env have a time limit?")
-                length[i] = t + 1
-                live.remove(i)
+        ended = running & (term | trunc)
+        if np.count_nonzero(ended):                 # an episode ended: has a run's last?
+            running = running & ~ended
+            over = ~running.reshape(k, n).any(axis=1)
+            for i in list(live):
+                if over[i]:
+                    length[i] = t + 1
+                    live.remove(i)
+        if t + 1 >= first_limit:
+            for i in list(live):
+                if t + 1 >= asks[i][3]:
+                    out[i] = RuntimeError(f"collect_episodes: episodes still running after "
+                                          f"{asks[i][3]} steps; does the env have a time limit?")
+                    length[i] = t + 1
+                    live.remove(i)
         if not live:
             break
     for i in live:                              # (the time limit ends every episode before)
