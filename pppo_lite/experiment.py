@@ -898,9 +898,11 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     their whole groups do not deal out evenly (three learning agents on two workers): whole
     groups would leave a worker idle for up to a group's length at the end. "Evenly": dealt
     largest first to the least loaded worker, each run weighing one (the random agent's
-    :data:`~pppo_lite.fast.seeds.RUN_WEIGHT`), no worker gets more than 15% over the mean; so
-    Figure 3's CPO, PPPO and random groups stay whole (CPO on one worker, PPPO and the random
-    agent on the other). Tasks keep the order of their first run."""
+    :data:`~pppo_lite.fast.seeds.RUN_WEIGHT`), no worker gets more than 15% over the mean. A
+    light agent's groups (weighing less than one a run) are split over the workers anyway: they
+    fill the ends of the heavy groups. So Figure 3's CPO and PPPO groups stay whole, one on each
+    worker, and the random agent's runs follow on both. Tasks keep the order of their first
+    run."""
     workers = max(workers, 1)
     size = max(1, min(fast_seeds.MAX_GROUP, math.ceil(len(todo) / workers)))
     per_config = collections.Counter(spec.group_id for spec in todo)
@@ -922,8 +924,9 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
         if size == 1 or not fast_seeds.batchable(spec):
             tasks.append([spec])
             continue
-        cap = size if spec.algo not in fast_seeds.STEP_BATCHED_ALGOS and not split_all \
-            else min(size, math.ceil(per_config[spec.group_id] / workers))
+        whole = (spec.algo not in fast_seeds.STEP_BATCHED_ALGOS and not split_all
+                 and fast_seeds.RUN_WEIGHT.get(spec.algo, 1.0) >= 1.0)
+        cap = size if whole else min(size, math.ceil(per_config[spec.group_id] / workers))
         task = open_task.get(spec.group_id)
         if task is None or len(task) >= cap:
             task = open_task[spec.group_id] = []

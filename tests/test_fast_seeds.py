@@ -208,10 +208,10 @@ def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     assert [len(t) for t in ex.batch_groups(fifteen, 3)] == [5, 5, 5]
     twenty = fifteen + ex.plan("lagrangian", range(5), iterations=3)         # 4 groups do
     assert [len(t) for t in ex.batch_groups(twenty, 2)] == [5, 5, 5, 5]
-    # Figure 3: CPO on one worker, PPPO and the light random agent on the other
+    # Figure 3: CPO on one worker, PPPO on the other, the light random agent's runs after both
     f3 = ex.batch_groups(ex.figure3_specs(iterations=3), 2)
     assert [(len(t), {s.algo for s in t}) for t in f3] == [(5, {"cpo"}), (5, {"pppo"}),
-                                                           (5, {"random"})]
+                                                           (3, {"random"}), (2, {"random"})]
     # a fourth agent: whole groups would load the workers 5+5 | 5+0.75, so all are split
     four = ex.figure3_specs(iterations=3) + ex.plan("lagrangian", range(5), iterations=3)
     assert [len(t) for t in ex.batch_groups(four, 2)] == [3, 2] * 4
