@@ -330,12 +330,16 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     """Take one CPO step on ``policy`` in place (steps 3-6); return its diagnostics.
 
     ``obs`` (B, obs_dim), ``act``, ``adv_rew``, ``adv_cost``, ``weight`` (B,): the batch's valid
-    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast``: :mod:`pppo_lite.fast.cpo`;
+    steps; ``c`` = J[C] - C_max (or Eq. CPO-6's bound); ``fast``: :mod:`pppo_lite.fast.cpo`
+    (its whole update in numpy for the report's small two-action policy, else its pieces);
     ``fisher_subsample``: H from every round(1/share)-th state (1: all).
     Diagnostics: ``case`` (index into :data:`CASES`), ``kl_mult``, ``cost_mult``, ``kl_model``
     ((1/2) x^T H x), ``step_kl``, ``ls_steps``, ``accepted``, ``step_scale``, and of the accepted
     step g^T x, b^T x (``reward_gain_pred``, ``cost_change_pred``), the measured dL_R, dL_C
     (``surr_reward_change``, ``surr_cost_change``), ``g_norm``, ``b_norm``."""
+    if fast and fast_cpo.numpy_update_supported(policy, fisher_subsample):
+        return fast_cpo.cpo_update(policy, obs, act, adv_rew, adv_cost, weight, c, delta,
+                                   damping, cg_iters, backtrack_coeff, max_backtracks, iteration)
     params = [p for p in policy.parameters() if p.requires_grad]
     theta_k = core.flat_params(policy)
     impl = fast_cpo if fast else core

@@ -225,11 +225,34 @@ def _compare_updates(policy, obs, act, adv_rew, adv_cost, weight, cs, rel, kl_re
     return seen
 
 
-def test_cpo_update_fast_matches_the_reference_in_every_case():
-    # c: trust region, dual (safe, unsafe), recovery; float32 (see the module docstring)
-    seen = _compare_updates(*_update_problem(), cs=(-5.0, -1e-3, 0.5, 50.0), rel=1e-3,
-                            kl_rel=1e-4)
+def test_cpo_update_fast_matches_the_reference_in_every_case(monkeypatch):
+    # c: trust region, dual (safe, unsafe), recovery; float32 (see the module docstring). The
+    # report's policy takes the update in numpy (fast_cpo.cpo_update), checked here; with H on
+    # a share of the states, the torch update with the fast pieces
+    problem = _update_problem()
+    assert fast_cpo.numpy_update_supported(problem[0])
+    seen = _compare_updates(*problem, cs=(-5.0, -1e-3, 0.5, 50.0), rel=1e-3, kl_rel=1e-4)
     assert seen == {"trust_region", "dual_active", "recovery"}
+    monkeypatch.setattr(fast_cpo, "numpy_update_supported", lambda *_: False)
+    seen = _compare_updates(*problem, cs=(-5.0, 0.5, 50.0), rel=1e-3, kl_rel=1e-4)
+    assert seen == {"trust_region", "dual_active", "recovery"}
+
+
+def test_the_numpy_update_takes_only_the_small_two_action_softmax_policies():
+    space = spaces.Box(-1.0, 1.0, (4,))
+    make = lambda hidden, n=2: core.make_policy(  # noqa: E731
+        space, spaces.Discrete(n), hidden, "sigmoid", "truncated_normal",
+        torch.Generator().manual_seed(0))
+    assert fast_cpo.numpy_update_supported(make((10,)))                   # 72 parameters
+    assert not fast_cpo.numpy_update_supported(make((10,)), fisher_subsample=0.5)
+    assert not fast_cpo.numpy_update_supported(make((10,), n=3))
+    assert not fast_cpo.numpy_update_supported(make((64, 32)))           # over 256
+    frozen = make((10,))
+    frozen.logits_net[0].bias.requires_grad_(False)
+    assert not fast_cpo.numpy_update_supported(frozen)
+    gaussian = core.make_policy(space, spaces.Box(-1.0, 1.0, (2,)), (10,), "tanh",
+                                "truncated_normal", torch.Generator().manual_seed(0))
+    assert not fast_cpo.numpy_update_supported(gaussian)
 
 
 def test_cpo_update_fast_matches_the_reference_with_a_gaussian_policy():

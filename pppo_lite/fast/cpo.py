@@ -7,6 +7,7 @@ these; the notebooks show the references.
 ============================  ==========================================  =====================
 fast                          reference                                   equal to
 ============================  ==========================================  =====================
+:func:`cpo_update`            :func:`pppo_lite.cpo.cpo_update`            float32 rounding
 :func:`fisher_product`        :func:`pppo_lite.core.fisher_product`       float rounding (~1e-6)
 :func:`conjugate_gradient`    :func:`pppo_lite.core.conjugate_gradient`   float rounding
 :class:`StackedCritics`       :class:`pppo_lite.core.ValueCritics`        float32 rounding
@@ -22,12 +23,16 @@ policy J^T diag(sigma^-2) J / B with J the means', and 2 I on log sigma), comput
 update, so each of the ~20 conjugate-gradient products is two small matrix products instead of
 a double-backpropagation pass; the two critics are stacked along a leading axis and fitted in
 one batched pass with the gradient and Adam written out, without building autograd graphs; and
-the reward and cost GAE recursions run as one pass over twice the columns.
+the reward and cost GAE recursions run as one pass over twice the columns. For the report's
+own policy (two actions, a few dozen parameters) the whole update runs in numpy
+(:func:`cpo_update`): its gradients, Fisher matrix and line search are then a few dozen numpy
+calls on the batch instead of torch's autograd and forward passes.
 """
 from __future__ import annotations
 
 import math
 import threading
+import weakref
 from typing import Callable
 
 import numpy as np
@@ -35,12 +40,13 @@ import torch
 from torch import nn
 
 from pppo_lite import core
-from pppo_lite.fast.nets import ACTIVATION_GRADS
+from pppo_lite.fast.nets import (ACTIVATION_GRADS, log_softmax, numpy_backprop_supported,
+                                 numpy_backward, numpy_forward, numpy_forward_cached)
 
 __all__ = ["fisher_product", "logits_jacobian", "fisher_vector_product_jacobian",
            "dist_and_logp", "logp_and_kl", "StackedCritics", "reward_and_cost_gae",
            "JACOBIAN_MAX_ENTRIES", "EXPLICIT_FISHER_MAX", "fit_together", "minibatch_rows",
-           "FormedFisher", "conjugate_gradient"]
+           "FormedFisher", "conjugate_gradient", "numpy_update_supported", "cpo_update"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,6 +291,141 @@ def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
     logp_all = policy.log_probs(obs)
     logp = logp_all.gather(-1, act.long().unsqueeze(-1)).squeeze(-1)
     return logp, (dist_k.exp() * (dist_k - logp_all)).sum(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole update in numpy, for the report's small two-action policy
+# --------------------------------------------------------------------------------------------
+def numpy_update_supported(policy: nn.Module, fisher_subsample: float = 1.0) -> bool:
+    """Whether :func:`cpo_update` applies: a two-action softmax policy whose network
+    :func:`pppo_lite.fast.nets.numpy_backprop_supported` evaluates, with at most
+    :data:`EXPLICIT_FISHER_MAX` parameters, all trained, H taken on every state."""
+    if type(policy) is not core.CategoricalPolicy or fisher_subsample != 1.0:
+        return False
+    entry = _NUMPY_POLICIES.get(policy)
+    if entry is None:
+        net = policy.logits_net
+        params = list(policy.parameters())
+        ok = (numpy_backprop_supported(net) and isinstance(net[-1], nn.Linear)
+              and net[-1].out_features == 2
+              and [id(p) for p in params] == [id(p) for p in net.parameters()]
+              and sum(p.numel() for p in params) <= EXPLICIT_FISHER_MAX)
+        entry = _NUMPY_POLICIES[policy] = (ok, params, [None] * len(params), [None] * len(params))
+    return entry[0] and all(p.requires_grad for p in entry[1])
+
+
+_NUMPY_POLICIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+"""Per policy: (:func:`numpy_update_supported`'s structural answer, its parameters, their
+storage pointers, numpy views of them); walking the modules on every call would cost a tenth
+of an update."""
+
+
+def _theta_views(policy: nn.Module) -> list[np.ndarray]:
+    """Numpy views of the policy's parameters (in ``flat_params`` order), rebuilt if a
+    parameter's storage moved."""
+    _, params, ptrs, views = _NUMPY_POLICIES[policy]
+    for i, p in enumerate(params):
+        if ptrs[i] != p.data_ptr():
+            ptrs[i], views[i] = p.data_ptr(), p.detach().numpy()
+    return views
+
+
+def _set_theta(views: list[np.ndarray], flat: np.ndarray) -> None:
+    """``core.set_flat_params`` on the numpy views of :func:`_theta_views`."""
+    i = 0
+    for v in views:
+        v.reshape(-1)[:] = flat[i:i + v.size]
+        i += v.size
+
+
+def _pair_jacobian(cache: list) -> np.ndarray:
+    """Each state's gradient of the logits' difference z_1 - z_0 with respect to the flat
+    parameters, (B, n), from a :func:`pppo_lite.fast.nets.numpy_forward_cached` pass: the
+    backward pass of :func:`pppo_lite.fast.nets.numpy_backward` kept per state (for y = x W^T
+    + b a state's dW is the outer product g x^T and its db is g)."""
+    n_states = len(cache[0][1])
+    g = np.empty((n_states, 2), dtype=np.float32)
+    g[:, 0], g[:, 1] = -1.0, 1.0
+    pieces = []
+    for i in range(len(cache) - 1, -1, -1):
+        a, b = cache[i]
+        if isinstance(a, np.ndarray):            # Linear: (weight, its input)
+            pieces.append(g)
+            pieces.append((g[:, :, None] * b[:, None, :]).reshape(n_states, -1))
+            if i > 0:
+                g = g @ a
+        else:                                     # activation: (derivative fn, its output)
+            g = g * a(b)
+    return np.concatenate(pieces[::-1], axis=1)
+
+
+def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew: torch.Tensor,
+               adv_cost: torch.Tensor, weight: torch.Tensor, c: float, delta: float,
+               damping: float = 0.01, cg_iters: int = 10, backtrack_coeff: float = 0.8,
+               max_backtracks: int = 10, iteration: int = 0) -> dict:
+    """Drop-in for :func:`pppo_lite.cpo.cpo_update` where :func:`numpy_update_supported`:
+    the same steps 3-6 on numpy arrays (float32, as torch computes them), the same diagnostics.
+
+    At theta_k every ratio is 1 and its gradient is that of log pi(a|s), so g and b are one
+    backward pass each from d L / d log pi_t = w_t A_t; H is formed from the logits'
+    difference (:func:`_pair_jacobian`); the dual, the conjugate gradient and the line search's
+    acceptance are :mod:`pppo_lite.cpo`'s own; each candidate step is one forward pass. Equal to
+    the torch update to float32 rounding (``tests/test_fast_cpo.py``)."""
+    from pppo_lite import cpo as readable            # (it imports this module)
+    net = policy.logits_net
+    views = _theta_views(policy)
+    theta_k = np.concatenate([v.reshape(-1) for v in views])
+    o = np.asarray(obs.numpy(), dtype=np.float32)
+    a = act.numpy().astype(np.int64)
+    rows = np.arange(len(a))
+    w, adv_r, adv_c = weight.numpy(), adv_rew.numpy(), adv_cost.numpy()
+    logits, cache = numpy_forward_cached(net, o)                     # pi_k
+    logp_k, probs = log_softmax(logits)
+    logp_old = logp_k[rows, a]
+    w_r, w_c = w * adv_r, w * adv_c                                  # rho = 1 at theta_k
+    r0 = core.check_finite("reward surrogate", float(w_r.sum()), iteration)   # Eq. CPO-5
+    c0 = core.check_finite("cost surrogate", float(w_c.sum()), iteration)
+    grads = []
+    for coeff in (w_r, w_c):                         # step 3: d L / d z = coeff (onehot - p)
+        g_logits = -probs * coeff[:, None]
+        g_logits[rows, a] += coeff
+        grads.append(torch.from_numpy(np.concatenate(
+            [x.ravel() for x in numpy_backward(cache, g_logits)])))
+    g = core.check_finite("reward gradient g", grads[0], iteration)
+    b = core.check_finite("cost gradient b", grads[1], iteration)
+    jac = _pair_jacobian(cache)                      # steps 4-5, H from the logits' difference
+    h = torch.from_numpy(jac.T @ ((probs[:, 0] * probs[:, 1])[:, None] * jac) / len(a))
+
+    def check(v: torch.Tensor) -> torch.Tensor:
+        v = v.detach().to(h.dtype)
+        if v.shape != (h.shape[0],):
+            raise ValueError(f"fisher product: v has shape {tuple(v.shape)}, the parameters "
+                             f"({h.shape[0]},)")
+        return v
+    fvp = FormedFisher(h, damping, check)
+    sol = readable.solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters,
+                                  cg=conjugate_gradient)
+    x = sol.step
+    kl_model = 0.5 * float(x @ fvp(x))
+    x_np, p_k = x.numpy(), np.exp(logp_k)
+
+    def evaluate(scale: float):                       # the policy at theta_k + scale x
+        _set_theta(views, theta_k + scale * x_np)
+        logp_all = log_softmax(numpy_forward(net, o))[0]
+        kl = core.check_finite("KL", float((p_k * (logp_k - logp_all)).sum(-1).mean()),
+                               iteration)
+        ratio = np.exp(logp_all[rows, a] - logp_old)
+        return kl, float((w_r * ratio).sum()) - r0, float((w_c * ratio).sum()) - c0
+    res = readable.line_search(evaluate, float(c), float(delta), backtrack_coeff,
+                               max_backtracks)                        # step 6
+    _set_theta(views, theta_k + res.scale * x_np)
+    return {"case": readable.CASES.index(sol.case), "kl_mult": sol.kl_mult,
+            "cost_mult": sol.cost_mult, "kl_model": kl_model, "step_kl": res.kl,
+            "ls_steps": res.n_backtracks, "accepted": float(res.accepted),
+            "step_scale": res.scale, "reward_gain_pred": res.scale * sol.reward_gain,
+            "cost_change_pred": res.scale * sol.cost_change,
+            "surr_reward_change": res.reward_change, "surr_cost_change": res.cost_change,
+            "g_norm": float(g.norm()), "b_norm": float(b.norm())}
 
 
 # --------------------------------------------------------------------------------------------
