@@ -8,10 +8,11 @@ more episodes, so the batch is the same for every network):
    products + 10 CG iterations per solve, the dual step, the backtracking line search), at the
    report's policy network (4-10-2, sigmoid) and at 4-64-64-2. Each repeat restarts from the same
    parameters; the median of the repeats is printed, split into the line search's share.
-   The Fisher-vector products come from the logits' Jacobian for these small categorical
-   networks (:func:`pppo_lite.fast.cpo.fisher_product`, the default ``fast`` path); the peer in
-   the same run is the same update with the reference products by double backpropagation
-   (:func:`pppo_lite.core.fisher_product`, ``fast=False``).
+   The default ``fast`` path is the whole update in numpy at the report's network
+   (:func:`pppo_lite.fast.cpo.cpo_update`) and, at 4-64-64-2, the torch update with the Fisher-
+   vector products from the logits' Jacobian (:func:`pppo_lite.fast.cpo.fisher_product`); the
+   peer in the same run is the readable update with the reference products by double
+   backpropagation (:func:`pppo_lite.core.fisher_product`, ``fast=False``).
 2. Time per solve of Eq. (CPO-1) on the same problem with an explicit matrix H (the damped
    Fisher matrix of the report's network, 72 parameters, from torch.autograd.functional.hessian):
    :func:`pppo_lite.cpo.solve_dual` (closed form), :func:`pppo_lite.cpo.solve_dual_hvp`
@@ -217,7 +218,7 @@ for hidden in ((10,), (64, 64)):
 print(f"   ratio 64x64 / report net: {rows[(64, 64)] / rows[(10,)]:.2f}")
 _, _, total_db, ls_db, _, _ = time_update_double_backprop((10,))
 print(f"   peer, report net with double-backprop Fisher products: {1e3 * total_db:7.2f} ms per "
-      f"update (Jacobian products {total_db / rows[(10,)]:.1f}x faster)")
+      f"update (the fast path, numpy, {total_db / rows[(10,)]:.1f}x faster)")
 
 n, solves, err = time_solves()
 print(f"\n2. Time per solve of Eq. (CPO-1), explicit damped Fisher matrix of the report's net "
