@@ -250,6 +250,7 @@ def test_the_numpy_update_takes_only_the_small_two_action_softmax_policies():
     frozen = make((10,))
     frozen.logits_net[0].bias.requires_grad_(False)
     assert not fast_cpo.numpy_update_supported(frozen)
+    assert not fast_cpo.numpy_update_supported(make((10,)).double())
     gaussian = core.make_policy(space, spaces.Box(-1.0, 1.0, (2,)), (10,), "tanh",
                                 "truncated_normal", torch.Generator().manual_seed(0))
     assert not fast_cpo.numpy_update_supported(gaussian)

@@ -299,7 +299,9 @@ def logp_and_kl(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, dist_k
 def numpy_update_supported(policy: nn.Module, fisher_subsample: float = 1.0) -> bool:
     """Whether :func:`cpo_update` applies: a two-action softmax policy whose network
     :func:`pppo_lite.fast.nets.numpy_backprop_supported` evaluates, with at most
-    :data:`EXPLICIT_FISHER_MAX` parameters, all trained, H taken on every state."""
+    :data:`EXPLICIT_FISHER_MAX` parameters, all trained and float32, H taken on every state.
+    (Its parameters are listed at the first call: a parameter object replaced later is not
+    seen; ``load_state_dict`` and in-place updates are.)"""
     if type(policy) is not core.CategoricalPolicy or fisher_subsample != 1.0:
         return False
     entry = _NUMPY_POLICIES.get(policy)
@@ -311,7 +313,7 @@ def numpy_update_supported(policy: nn.Module, fisher_subsample: float = 1.0) -> 
               and [id(p) for p in params] == [id(p) for p in net.parameters()]
               and sum(p.numel() for p in params) <= EXPLICIT_FISHER_MAX)
         entry = _NUMPY_POLICIES[policy] = (ok, params, [None] * len(params), [None] * len(params))
-    return entry[0] and all(p.requires_grad for p in entry[1])
+    return entry[0] and all(p.requires_grad and p.dtype == torch.float32 for p in entry[1])
 
 
 _NUMPY_POLICIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
