@@ -18,18 +18,20 @@ most of those calls.
 * :mod:`pppo_lite.fast.pppo`: PPPO's PPO-clip steps, g_C, step KL and value fit by those
   passes, the KL projection's Fisher-vector products as a forward-mode and a backward pass, and
   GAE over whole episodes as one matrix product.
-* :mod:`pppo_lite.fast.cpo`: CPO's Fisher-vector products through the logits' Jacobian (for
-  small networks the Fisher matrix formed once, and conjugate gradient in numpy), both
-  critics fitted as one stacked network with a written-out Adam, and one GAE pass for reward
-  and cost (drop-ins for :func:`pppo_lite.core.fisher_product`, :class:`pppo_lite.core.ValueCritics`
-  and :func:`pppo_lite.core.reward_and_cost_gae`).
+* :mod:`pppo_lite.fast.cpo`: for the report's two-action policy the whole CPO update in numpy
+  (a drop-in for :func:`pppo_lite.cpo.cpo_update`); for other policies CPO's Fisher-vector
+  products through the logits' Jacobian (for small networks the Fisher matrix formed once, and
+  conjugate gradient in numpy); both critics fitted as one stacked network with a written-out
+  Adam, and one GAE pass for reward and cost (drop-ins for :func:`pppo_lite.core.fisher_product`,
+  :class:`pppo_lite.core.ValueCritics` and :func:`pppo_lite.core.reward_and_cost_gae`).
 * :mod:`pppo_lite.fast.optim`: torch's Adam and SGD steps in numpy on the parameters and the
   optimizer's own state (a drop-in for setting ``p.grad`` and calling ``opt.step()``).
 * :mod:`pppo_lite.fast.sdqn`: sDQN's per-state LP solved for a whole minibatch of states at once
   (a drop-in for :func:`pppo_lite.sdqn.solve_lp`), and its Q step for the three Q networks
   stacked in one vector (a drop-in for :func:`pppo_lite.sdqn.update_q`).
 * :mod:`pppo_lite.fast.seeds`: the seeds of one configuration trained side by side, their
-  episodes stepped as one vector env with one stacked policy forward (what
+  episodes stepped as one vector env (CartPole's physics in fewer numpy calls) with one
+  stacked policy forward (what
   :func:`pppo_lite.core.collect_episodes` gives each run alone, bit for bit), sDQN's Q steps as
   one stacked pass over every run's networks (:func:`pppo_lite.fast.sdqn.q_steps`, each run's
   step alone, bit for bit), CPO's critic fits as one (:func:`pppo_lite.fast.cpo.fit_together`);
