@@ -71,7 +71,7 @@ from pppo_lite.fast import cpo as fast_cpo
 
 __all__ = ["CASES", "DELTA_GRID", "CPOConfig", "CPOStep", "solve_dual", "solve_dual_hvp",
            "dual_case", "assemble_step", "LineSearchResult", "line_search", "cpo_surrogates",
-           "episode_weights", "cost_bound", "cpo_update", "train"]
+           "episode_weights", "cost_bound", "cpo_update", "update_diagnostics", "train"]
 
 CASES = ("recovery", "dual_active", "dual_inactive", "trust_region")
 """The closed form's cases (History's ``case`` is the index): ``trust_region``, the plane misses
@@ -368,6 +368,12 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
         return float(kl), float(sr) - r0, float(sc) - c0
     res = line_search(evaluate, float(c), float(delta), backtrack_coeff, max_backtracks)  # step 6
     core.set_flat_params(policy, theta_k + res.scale * x)
+    return update_diagnostics(sol, res, kl_model, g, b)
+
+
+def update_diagnostics(sol: CPOStep, res: LineSearchResult, kl_model: float, g, b) -> dict:
+    """The diagnostics :func:`cpo_update` returns, from its step, its line search, (1/2) x^T H x
+    and the gradients."""
     return {"case": CASES.index(sol.case), "kl_mult": sol.kl_mult, "cost_mult": sol.cost_mult,
             "kl_model": kl_model, "step_kl": res.kl, "ls_steps": res.n_backtracks,
             "accepted": float(res.accepted), "step_scale": res.scale,

@@ -178,7 +178,7 @@ def fisher_vector_product_jacobian(policy: nn.Module, obs: torch.Tensor, damping
             full[net_at.unsqueeze(1), net_at] = h
             full[range(sigma_at, sigma_at + k), range(sigma_at, sigma_at + k)] = 2.0
             h = full
-        return FormedFisher(h, damping, check)
+        return FormedFisher(h, damping)
 
     def fvp(v: torch.Tensor) -> torch.Tensor:
         v = check(v)
@@ -207,14 +207,17 @@ class FormedFisher:
     """v -> (H + damping I) v with the matrix formed, ``matrix`` (n, n) and ``matrix_np`` (its
     numpy view); :func:`conjugate_gradient` solves with it in numpy."""
 
-    def __init__(self, h: torch.Tensor, damping: float, check: Callable):
+    def __init__(self, h: torch.Tensor, damping: float):
         self.matrix = h.clone()
         self.matrix.diagonal().add_(damping)
         self.matrix_np = self.matrix.numpy()
-        self._check = check
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:
-        return self.matrix @ self._check(v)
+        v = v.detach().to(self.matrix.dtype)
+        if v.shape != (self.matrix.shape[0],):
+            raise ValueError(f"Fisher product: v has shape {tuple(v.shape)}, the parameters "
+                             f"({self.matrix.shape[0]},)")
+        return self.matrix @ v
 
 
 def conjugate_gradient(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor,
@@ -397,14 +400,7 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     b = core.check_finite("cost gradient b", grads[1], iteration)
     jac = _pair_jacobian(cache)                      # steps 4-5, H from the logits' difference
     h = torch.from_numpy(jac.T @ ((probs[:, 0] * probs[:, 1])[:, None] * jac) / len(a))
-
-    def check(v: torch.Tensor) -> torch.Tensor:
-        v = v.detach().to(h.dtype)
-        if v.shape != (h.shape[0],):
-            raise ValueError(f"fisher product: v has shape {tuple(v.shape)}, the parameters "
-                             f"({h.shape[0]},)")
-        return v
-    fvp = FormedFisher(h, damping, check)
+    fvp = FormedFisher(h, damping)
     sol = readable.solve_dual_hvp(g, b, float(c), float(delta), fvp, cg_iters,
                                   cg=conjugate_gradient)
     x = sol.step
@@ -421,13 +417,7 @@ def cpo_update(policy: nn.Module, obs: torch.Tensor, act: torch.Tensor, adv_rew:
     res = readable.line_search(evaluate, float(c), float(delta), backtrack_coeff,
                                max_backtracks)                        # step 6
     _set_theta(views, theta_k + res.scale * x_np)
-    return {"case": readable.CASES.index(sol.case), "kl_mult": sol.kl_mult,
-            "cost_mult": sol.cost_mult, "kl_model": kl_model, "step_kl": res.kl,
-            "ls_steps": res.n_backtracks, "accepted": float(res.accepted),
-            "step_scale": res.scale, "reward_gain_pred": res.scale * sol.reward_gain,
-            "cost_change_pred": res.scale * sol.cost_change,
-            "surr_reward_change": res.reward_change, "surr_cost_change": res.cost_change,
-            "g_norm": float(g.norm()), "b_norm": float(b.norm())}
+    return readable.update_diagnostics(sol, res, kl_model, g, b)
 
 
 # --------------------------------------------------------------------------------------------
