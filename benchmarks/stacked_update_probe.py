@@ -60,11 +60,10 @@ def make_runs(cfg, rows: tuple[int, ...] | None):
         opt = core.adam(agent.policy_parameters(), cfg.policy_lr)
         batch = core.collect_episodes(env, core.PolicyActor(agent.policy, rng), rng)
         data = pppo.prepare_batch(agent, batch, 1.0, cfg)
-        if rows is not None:
-            reps = -(-rows[seed] // len(data.adv))
-            data = types.SimpleNamespace(**{name: getattr(data, name).repeat(reps)[:rows[seed]]
-                                            if getattr(data, name).ndim == 1 else
-                                            getattr(data, name).repeat(reps, 1)[:rows[seed]]
+        if rows is not None:                 # the collected rows, repeated to rows[seed]
+            n, reps = rows[seed], -(-rows[seed] // len(data.adv))
+            tile = lambda x: x.repeat(reps, *[1] * (x.ndim - 1))[:n]  # noqa: E731
+            data = types.SimpleNamespace(**{name: tile(getattr(data, name))
                                             for name in ("obs", "act", "logp_old", "adv")})
         runs.append((agent, opt, data))
     return runs
@@ -98,6 +97,8 @@ class StackedSketch:
         self.m = [np.zeros_like(w) for w in self.w]
         self.v = [np.zeros_like(w) for w in self.w]
         self.n = np.array(sizes, np.float32)[:, None]
+        group = runs[0][1].param_groups[0]              # the runs' own Adam settings
+        self.betas, self.eps = group["betas"], group["eps"]
         self.cfg, self.t = cfg, 0
 
     def __call__(self) -> None:
@@ -134,13 +135,14 @@ class StackedSketch:
                     y = outputs[i - 1]
                     delta *= y * (1.0 - y)
             self.t += 1
+            beta1, beta2 = self.betas
             for w, m, v, grad in zip(self.w, self.m, self.v, grads):     # Adam
-                m += np.float32(0.1) * (grad - m)
-                v *= np.float32(0.999)
-                v += np.float32(0.001) * (grad * grad)
-                denom = np.sqrt(v) / np.float32(np.sqrt(1 - 0.999 ** self.t))
-                denom += np.float32(1e-8)
-                w -= np.float32(cfg.policy_lr / (1 - 0.9 ** self.t)) * (m / denom)
+                m += np.float32(1 - beta1) * (grad - m)
+                v *= np.float32(beta2)
+                v += np.float32(1 - beta2) * (grad * grad)
+                denom = np.sqrt(v) / np.float32(np.sqrt(1 - beta2 ** self.t))
+                denom += np.float32(self.eps)
+                w -= np.float32(cfg.policy_lr / (1 - beta1 ** self.t)) * (m / denom)
 
 
 def per_call_ms(fn, reps: int = 200) -> float:
