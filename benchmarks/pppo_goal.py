@@ -15,10 +15,14 @@ and a median wall time to the first solving iteration under 20 s (``wall_time`` 
 this machine, one torch thread).
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/pppo_goal.py [--preset tuned|report]
-[--seeds 0 1 2 3 4] [--iters N [N ...]] [--projection l2|kl|none] [--set FIELD=VALUE ...]``.
+[--seeds 0 1 2 3 4] [--iters N [N ...]] [--projection l2|kl|none] [--set FIELD=VALUE ...]
+[--where]``.
 ``--preset report`` runs the report's hyperparameters; several ``--iters`` check that the goal
 holds at each budget (e.g. ``--iters 400 800``); ``--set`` overrides PPPOConfig fields of the
-preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``.
+preset (Python literals), e.g. ``--set cost_deadband=20.0 cost_margin=40.0``. ``--where`` also
+plays 180 episodes of each seed's final policy (on a generator of its own, so training is
+unchanged) and prints where the cart spends them: its mean position and how the episodes end
+(time limit, pole down, off the left or the right edge of the track).
 
 Measured (tuned preset, 400 iterations, 60 episodes per batch; solved and kept): 19 of seeds 0-19
 (the seeds the preset was chosen on), 18 of the fresh seeds 20-39 and 17 of 40-59; with 20
@@ -37,7 +41,10 @@ import dataclasses
 import statistics
 import time
 
-from pppo_lite import experiment, pppo
+import numpy as np
+
+import pppo_lite
+from pppo_lite import core, experiment, pppo
 
 GOAL_SHARE = 0.95
 """Share of seeds that must be solved and kept."""
@@ -58,7 +65,35 @@ def configure(base, iters=None, projection=None, overrides=None):
     return base, changed
 
 
-def run(preset: str, seeds, iters=None, projection=None, overrides=None):
+def where_it_ends(agent, env_id: str, seed: int, batches: int = 3, per_batch: int = 60) -> str:
+    """Play ``batches`` x ``per_batch`` episodes of ``agent``'s policy on CartPole and return a
+    line: the cart's mean position over every step and how the episodes ended."""
+    env = pppo_lite.make_vec(env_id, per_batch)
+    threshold = getattr(env.env, "x_threshold", None)
+    if threshold is None:
+        return "final policy: not a CartPole task"
+    rng = np.random.default_rng([seed, 7919])       # not the training streams
+    ends = dict(time=0, pole=0, left=0, right=0)
+    positions, lengths = [], []
+    for _ in range(batches):
+        batch = core.collect_episodes(env, core.PolicyActor(agent.policy, rng), rng)
+        length = batch.valid.sum(0)
+        for i, n in enumerate(length):
+            positions.append(batch.obs[:n, i, 0])
+            lengths.append(n)
+            x = batch.next_obs[n - 1, i, 0]
+            if batch.truncated[n - 1, i] and not batch.terminated[n - 1, i]:
+                ends["time"] += 1
+            else:
+                ends["right" if x > threshold else "left" if x < -threshold else "pole"] += 1
+    x_mean = float(np.concatenate(positions).mean())
+    return (f"final policy over {len(lengths)} episodes: mean cart position {x_mean:+.2f} "
+            f"(cost where x > 0), mean length {np.mean(lengths):.0f}; ended at the time limit "
+            f"{ends['time']}, pole down {ends['pole']}, off the left edge {ends['left']}, off "
+            f"the right edge {ends['right']}")
+
+
+def run(preset: str, seeds, iters=None, projection=None, overrides=None, where=False):
     base, changed = configure(PRESETS[preset], iters, projection, overrides)
     print(f"preset {preset!r}; differs from the report's in: {changed or 'nothing'}")
     rows = []
@@ -78,6 +113,8 @@ def run(preset: str, seeds, iters=None, projection=None, overrides=None):
               f"iterations solving {s['tail_solved_share']:.0%} | projections {s['projected']}, "
               f"fallbacks {s['fallback']}, steps shrunk (trust region or cap) {s['shrunk']}, run {s['total_s']:.1f} s for {s['iters']} iterations",
               flush=True)
+        if where:
+            print(f"seed {seed}: {where_it_ends(hist.agent, base.env_id, seed)}", flush=True)
     times = [r["first_solve_time"] for r in rows]
     median = statistics.median(times) if all(t == t for t in times) else float("nan")
     n_ok = sum(r["solved"] and r["tail_solved"] for r in rows)
@@ -99,9 +136,12 @@ def main(argv=None):
                    help="override iterations (several: one run of every seed per budget)")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="PPPOConfig overrides of the preset, e.g. cost_deadband=20.0 (Python literals)")
+    p.add_argument("--where", action="store_true",
+                   help="also play each final policy and print where its cart goes")
     args = p.parse_args(argv)
     overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
-    met = [run(args.preset, args.seeds, n, args.projection, overrides) for n in args.iters]
+    met = [run(args.preset, args.seeds, n, args.projection, overrides, args.where)
+           for n in args.iters]
     return 0 if all(met) else 1
 
 
