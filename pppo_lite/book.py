@@ -136,8 +136,12 @@ def scrub_outputs(nb, paths: list[tuple[re.Pattern, str]]) -> None:
                 out.traceback = [scrub(t) for t in out.traceback]
 
 
-def execute_notebook(path: Path, timeout: int, env: dict[str, str]):
-    """Execute one notebook; return (executed notebook, None) or (partial notebook, failure text)."""
+def execute_notebook(path: Path, timeout: int, env: dict[str, str],
+                     cell_seconds: list | None = None):
+    """Execute one notebook; return (executed notebook, None) or (partial notebook, failure text).
+
+    ``cell_seconds``, if a list, receives (cell index, first line, seconds) for every code cell
+    run (``benchmarks/book_timing.py`` prints where a slow chapter's time goes)."""
     import nbformat
     from nbclient import NotebookClient
     from nbclient.exceptions import CellExecutionError
@@ -158,6 +162,7 @@ def execute_notebook(path: Path, timeout: int, env: dict[str, str]):
                 if cell.cell_type != "code":
                     continue
                 code_index += 1
+                t0 = time.perf_counter()
                 try:
                     client.execute_cell(cell, index)
                 except CellExecutionError as e:
@@ -165,6 +170,10 @@ def execute_notebook(path: Path, timeout: int, env: dict[str, str]):
                     failure = (f"cell {index} (code cell {code_index}, "
                                f"'{_first_line(cell.source)}') failed: {_first_line(reason, 300)}")
                     break
+                finally:
+                    if cell_seconds is not None:
+                        cell_seconds.append((index, _first_line(cell.source, 70),
+                                             time.perf_counter() - t0))
     finally:
         for k, v in old.items():
             if v is None:
@@ -239,13 +248,14 @@ def _write_if_changed(path: Path, text: str) -> bool:
 def build_book(notebooks: str | os.PathLike = "notebooks", out: str | os.PathLike = "build/book",
                figures: str | os.PathLike = "build/figures", timeout: int = 3600,
                only: list[str] | None = None, budget: str | None = None,
-               rerun: bool = False) -> int:
+               rerun: bool = False, cell_seconds: dict | None = None) -> int:
     """Execute (or take from the cache) the notebooks and build the site; return the exit code.
 
     ``budget`` None means ``PPPO_LITE_BUDGET``, else ``"full"``. Without ``only`` every notebook
     is published; with it only the chosen ones are brought up to date, and the rest of the site
     stays as it was. ``rerun`` executes the chosen notebooks even where the cache has them (after
-    an upgrade of a dependency, say, which the cache key does not see).
+    an upgrade of a dependency, say, which the cache key does not see). ``cell_seconds``, if a
+    dict, maps each executed chapter's name to its cells' times (:func:`execute_notebook`).
     """
     import nbformat
 
@@ -299,7 +309,8 @@ def build_book(notebooks: str | os.PathLike = "notebooks", out: str | os.PathLik
         else:
             before = _snapshot(fig_dir)
             t0 = time.perf_counter()
-            executed, failure = execute_notebook(path, timeout, env)
+            times = cell_seconds.setdefault(name, []) if cell_seconds is not None else None
+            executed, failure = execute_notebook(path, timeout, env, times)
             seconds = time.perf_counter() - t0
             executed.metadata[_CACHE_KEY] = key
             nb = executed

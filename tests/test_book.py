@@ -107,6 +107,20 @@ def test_book_caches_unchanged_chapters_and_only_keeps_the_rest(site, capsys, mo
     assert sorted(_runs(nbs)) == ["01", "01", "02", "02", "02"]
 
 
+def test_book_times_each_code_cell_of_an_executed_chapter(tmp_path, capsys):
+    nbs = tmp_path / "notebooks"
+    nbs.mkdir()
+    _write(nbs / "01_slow.ipynb", "# Slow", "x = 1", "import time\ntime.sleep(0.3)")
+    cells: dict = {}
+    assert build_book(nbs, tmp_path / "out", tmp_path / "figs", cell_seconds=cells) == 0
+    (i0, line0, s0), (i1, line1, s1) = cells["01_slow"]
+    assert (i0, line0, i1, line1) == (1, "x = 1", 2, "import time")   # markdown cell 0 skipped
+    assert s1 >= 0.3 and s0 < s1
+    cells.clear()                        # a chapter taken from the cache is not timed again
+    assert build_book(nbs, tmp_path / "out", tmp_path / "figs", cell_seconds=cells) == 0
+    assert cells == {}
+
+
 def test_book_restores_a_cached_chapters_figures(tmp_path, capsys):
     nbs = tmp_path / "notebooks"
     nbs.mkdir()
