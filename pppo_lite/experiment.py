@@ -935,6 +935,44 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     return tasks
 
 
+#: Rough seconds a run takes per unit of its budget on one core of the 2-core machine they were
+#: measured on (``benchmarks/run_costs.py`` prints them): per episode for the agents that train on
+#: batches of whole episodes (``iterations`` x ``episodes_per_batch``), per env step for the
+#: others (``total_steps``, or PPO's ``iterations`` x ``num_envs`` x ``n_steps``). They only order
+#: the tasks of a parallel backend (:func:`longest_first`), never change a result.
+SECONDS_PER_UNIT = {"cpo": 3e-3, "pppo": 2.5e-3, "lagrangian": 4e-3, "random": 5e-4, "pg": 1e-3,
+                    "sdqn": 7e-4, "dqn": 5e-4, "ppo": 5e-5, "a2c": 3e-5}
+
+
+def estimated_seconds(spec: RunSpec) -> float | None:
+    """A rough guess of ``spec``'s training time (:data:`SECONDS_PER_UNIT`), None if unknown."""
+    rate, c = SECONDS_PER_UNIT.get(spec.algo), spec.config
+    if rate is None:
+        return None
+    if "total_steps" in c:
+        units = c["total_steps"]
+    elif "episodes_per_batch" in c and "iterations" in c:
+        units = c["iterations"] * c["episodes_per_batch"]
+    elif {"iterations", "num_envs", "n_steps"} <= c.keys():
+        units = c["iterations"] * c["num_envs"] * c["n_steps"]
+    else:
+        return None
+    return float(units) * rate
+
+
+def longest_first(tasks: list[list[RunSpec]]) -> list[list[RunSpec]]:
+    """``tasks`` in the order a parallel backend should start them: the longest (by
+    :func:`estimated_seconds`, summed over a task's runs) first, so that no long task starts
+    last while the other workers run out of work (chapter 8's sDQN groups took longer than
+    all its other runs together). Ties keep their order; if any run's time cannot be guessed
+    the order is left as it is."""
+    guesses = [[estimated_seconds(spec) for spec in task] for task in tasks]
+    if any(g is None for task in guesses for g in task):
+        return list(tasks)
+    order = sorted(range(len(tasks)), key=lambda i: -sum(guesses[i]))
+    return [tasks[i] for i in order]
+
+
 def run_task(specs: Sequence[RunSpec], criteria: Criteria) -> list:
     """Run one task of :func:`batch_groups` in this process: each run's record or exception."""
     if len(specs) == 1:
@@ -955,7 +993,7 @@ def _task_outcomes(task, outcomes, finish, failures) -> None:
 
 def _run_processes(todo, criteria, workers, finish, failures) -> None:
     ctx = multiprocessing.get_context("spawn")
-    tasks = batch_groups(todo, workers)
+    tasks = longest_first(batch_groups(todo, workers))
     pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
                                initializer=_worker_init, initargs=(os.getpid(),))
     futures = {}
@@ -1005,7 +1043,8 @@ def _run_ray(todo, criteria, workers, address, finish) -> list[tuple[RunSpec, st
     failures = []
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_execute)
-        refs = {remote.remote(task, criteria): task for task in batch_groups(todo, workers)}
+        refs = {remote.remote(task, criteria): task
+                for task in longest_first(batch_groups(todo, workers))}
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)

@@ -224,6 +224,31 @@ def test_batch_groups_fill_the_workers_and_leave_other_runs_alone():
     assert not fast_seeds.batchable(ex.plan("cpo", [0], env_id="pppo_lite/PointCircle-v0")[0])
 
 
+def test_the_parallel_backends_start_the_longest_tasks_first():
+    # chapter 8: Figure 3's agents at 500 iterations, then sDQN's 60k-step runs, listed last
+    specs = ex.figure3_specs(("cpo", "pppo", "random", "lagrangian", "sdqn"), range(5), 500)
+    tasks = ex.batch_groups(specs, 2)
+    assert [t[0].algo for t in tasks][-2:] == ["sdqn", "sdqn"]
+    ordered = ex.longest_first(tasks)
+    assert [(t[0].algo, len(t)) for t in ordered][:2] == [("sdqn", 3), ("sdqn", 2)]
+    assert [t[0].algo for t in ordered][-2:] == ["random", "random"]
+    assert sorted(map(id, ordered)) == sorted(map(id, tasks))      # the same tasks, reordered
+    guesses = [sum(ex.estimated_seconds(s) for s in t) for t in ordered]
+    assert guesses == sorted(guesses, reverse=True)
+    # a run's budget in its own units: episodes, or env steps
+    cpo, sdqn, ppo = ex.plan("cpo", [0], iterations=10)[0], ex.plan("sdqn", [0])[0], \
+        ex.plan("ppo", [0], iterations=2)[0]
+    assert ex.estimated_seconds(cpo) == pytest.approx(10 * 5 * ex.SECONDS_PER_UNIT["cpo"])
+    assert ex.estimated_seconds(sdqn) == pytest.approx(60_000 * ex.SECONDS_PER_UNIT["sdqn"])
+    assert ex.estimated_seconds(ppo) == pytest.approx(2 * 4 * 128 * ex.SECONDS_PER_UNIT["ppo"])
+    # equal guesses keep their order; a run whose time cannot be guessed leaves the order alone
+    two = [[s] for s in ex.plan("pppo", [0, 1], iterations=3)]
+    assert ex.longest_first(two) == two
+    unknown = [ex.RunSpec("mine", "my_module", "MyConfig", {"seed": 0, "env_id": "x"})]
+    assert ex.longest_first([[cpo], unknown, [sdqn]]) == [[cpo], unknown, [sdqn]]
+    assert ex.longest_first([[cpo], [sdqn]]) == [[sdqn], [cpo]]
+
+
 def test_the_process_backend_runs_batched_groups_to_the_serial_results(tmp_path):
     specs = ex.plan("pppo", [0, 1], iterations=5) + ex.plan("cpo", [0, 1], iterations=4)
     assert [len(t) for t in ex.batch_groups(specs, 2)] == [2, 2]
