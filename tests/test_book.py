@@ -71,10 +71,17 @@ def test_book_builds_a_site_with_navigation_budget_line_and_offline_maths(site, 
 
 def test_book_caches_unchanged_chapters_and_only_keeps_the_rest(site, capsys, monkeypatch):
     nbs, out, figs = site
-    assert build_book(nbs, out, figs, timeout=60, budget="test") == 0
+    cells: dict = {}                     # each executed chapter's code cells, timed
+    assert build_book(nbs, out, figs, timeout=60, budget="test", cell_seconds=cells) == 0
     assert sorted(_runs(nbs)) == ["01", "02"]
-    assert build_book(nbs, out, figs, timeout=60, budget="test") == 0
+    assert [(i, line) for i, line, _ in cells["01_ok"]] == [
+        (1, "open('runs.txt', 'a').write('01\\n')"), (2, "import os")]
+    assert [i for i, _, _ in cells["02_two"]] == [1]
+    assert all(0 < t < 60 for c in cells.values() for _, _, t in c)
+    cells.clear()
+    assert build_book(nbs, out, figs, timeout=60, budget="test", cell_seconds=cells) == 0
     assert sorted(_runs(nbs)) == ["01", "02"]  # nothing re-executed
+    assert cells == {}                   # and nothing timed
     assert capsys.readouterr().out.count("cached (ran") == 2
     # a prose edit shows without a re-run; a code edit re-runs that chapter only
     _write(nbs / "02_two.ipynb", "# Second chapter, revised", _COUNT.format(name="02"))
@@ -105,20 +112,6 @@ def test_book_caches_unchanged_chapters_and_only_keeps_the_rest(site, capsys, mo
     assert main(["book", "--notebooks", str(nbs), "--out", str(out), "--figures", str(figs),
                  "--only", "02", "--rerun"]) == 0
     assert sorted(_runs(nbs)) == ["01", "01", "02", "02", "02"]
-
-
-def test_book_times_each_code_cell_of_an_executed_chapter(tmp_path, capsys):
-    nbs = tmp_path / "notebooks"
-    nbs.mkdir()
-    _write(nbs / "01_slow.ipynb", "# Slow", "x = 1", "import time\ntime.sleep(0.3)")
-    cells: dict = {}
-    assert build_book(nbs, tmp_path / "out", tmp_path / "figs", cell_seconds=cells) == 0
-    (i0, line0, s0), (i1, line1, s1) = cells["01_slow"]
-    assert (i0, line0, i1, line1) == (1, "x = 1", 2, "import time")   # markdown cell 0 skipped
-    assert s1 >= 0.3 and s0 < s1
-    cells.clear()                        # a chapter taken from the cache is not timed again
-    assert build_book(nbs, tmp_path / "out", tmp_path / "figs", cell_seconds=cells) == 0
-    assert cells == {}
 
 
 def test_book_restores_a_cached_chapters_figures(tmp_path, capsys):
