@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -45,11 +46,12 @@ def training_seconds(runs: Path) -> dict:
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if not isinstance(record, dict) or "train_seconds" not in record:
+        seconds = record.get("train_seconds") if isinstance(record, dict) else None
+        if not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
             continue
         key = (str(path.parent.relative_to(runs)), record.get("algo", "?"))
         n, total = out.get(key, (0, 0.0))
-        out[key] = (n + 1, total + float(record["train_seconds"] or 0.0))
+        out[key] = (n + 1, total + float(seconds))
     return out
 
 

@@ -86,9 +86,10 @@ def where_it_ends(agent, env_id: str, seed: int, batches: int = 3, per_batch: in
                 ends["time"] += 1
             else:
                 ends["right" if x > threshold else "left" if x < -threshold else "pole"] += 1
+    env.close()
     x_mean = float(np.concatenate(positions).mean())
-    return (f"final policy over {len(lengths)} episodes: mean cart position {x_mean:+.2f} "
-            f"(cost where x > 0), mean length {np.mean(lengths):.0f}; ended at the time limit "
+    return (f"final policy over {len(lengths)} episodes: mean cart position {x_mean:+.2f}, "
+            f"mean length {np.mean(lengths):.0f}; ended at the time limit "
             f"{ends['time']}, pole down {ends['pole']}, off the left edge {ends['left']}, off "
             f"the right edge {ends['right']}")
 

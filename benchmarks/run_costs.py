@@ -1,12 +1,13 @@
-"""Benchmark: what a run of each agent costs per unit of its budget (not a test).
+"""Benchmark: what a run of each agent costs per env step of its budget (not a test).
 
-`pppo_lite.experiment.SECONDS_PER_UNIT` holds rough seconds per episode (the agents that train
-on batches of whole episodes) or per env step (the others); a parallel backend starts the tasks
-it guesses longest first (`experiment.longest_first`). This trains each agent once on
-CartPoleLeft-v0 at a small budget, one run at a time in this process, and prints its measured
-rate beside the table's. Only the order of the rates matters (a wrong one costs idle workers,
-never a result), so agreement within a factor of about 2 is enough; the rate per episode grows as
-an agent learns to balance longer.
+`pppo_lite.experiment.SECONDS_PER_UNIT` holds rough seconds per env step of a run's budget
+(`experiment.budget_steps`: for the agents that train on batches of whole episodes, the episodes
+times the task's horizon, the most they can last); a parallel backend starts the tasks it
+guesses longest first (`experiment.longest_first`). This trains each agent once on
+CartPoleLeft-v0 (horizon 200) at a small budget, one run at a time in this process, and prints
+its measured rate beside the table's. Only the order of the guesses matters (a wrong one costs
+idle workers, never a result), so agreement within a factor of about 2 is enough; an
+episode-batch agent's rate grows as it learns to balance for longer.
 
 Run: ``flock /tmp/pppo_heavy.lock python benchmarks/run_costs.py [--seed 0]``.
 """
@@ -29,18 +30,17 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     core.setup_torch()
-    print(f"{'agent':12s} {'unit':8s} {'units':>8s} {'seconds':>8s} {'measured s/unit':>16s} "
+    print(f"{'agent':12s} {'budget steps':>12s} {'seconds':>8s} {'measured s/step':>16s} "
           f"{'table':>9s} {'ratio':>6s}")
     worst = 1.0
     for algo, budget in BUDGETS.items():
         spec = experiment.plan(algo, [args.seed], **budget)[0]
         record = experiment.run_spec(spec, experiment.Criteria())
-        units = experiment.estimated_seconds(spec) / experiment.SECONDS_PER_UNIT[algo]
-        rate = record["train_seconds"] / units
+        steps = experiment.budget_steps(spec)
+        rate = record["train_seconds"] / steps
         ratio = rate / experiment.SECONDS_PER_UNIT[algo]
         worst = max(worst, ratio, 1 / ratio)
-        unit = "step" if "total_steps" in spec.config or "n_steps" in spec.config else "episode"
-        print(f"{algo:12s} {unit:8s} {units:8.0f} {record['train_seconds']:8.2f} {rate:16.2e} "
+        print(f"{algo:12s} {steps:12.0f} {record['train_seconds']:8.2f} {rate:16.2e} "
               f"{experiment.SECONDS_PER_UNIT[algo]:9.1e} {ratio:6.2f}", flush=True)
     print(f"largest factor between a measured rate and the table's: {worst:.2f} "
           f"(enough: about 2, since only their order is used)")

@@ -935,29 +935,36 @@ def batch_groups(todo: Sequence[RunSpec], workers: int) -> list[list[RunSpec]]:
     return tasks
 
 
-#: Rough seconds a run takes per unit of its budget on one core of the 2-core machine they were
-#: measured on (``benchmarks/run_costs.py`` prints them): per episode for the agents that train on
-#: batches of whole episodes (``iterations`` x ``episodes_per_batch``), per env step for the
-#: others (``total_steps``, or PPO's ``iterations`` x ``num_envs`` x ``n_steps``). They only order
-#: the tasks of a parallel backend (:func:`longest_first`), never change a result.
-SECONDS_PER_UNIT = {"cpo": 3e-3, "pppo": 2.5e-3, "lagrangian": 4e-3, "random": 5e-4, "pg": 1e-3,
-                    "sdqn": 7e-4, "dqn": 5e-4, "ppo": 5e-5, "a2c": 3e-5}
+#: Rough seconds a run takes per env step of its budget on one core of the 2-core machine they
+#: were measured on (``benchmarks/run_costs.py`` measures them on CartPoleLeft-v0). A budget in env
+#: steps is ``total_steps``, PPO's ``iterations`` x ``num_envs`` x ``n_steps``, or for the agents
+#: that train on batches of whole episodes ``iterations`` x ``episodes_per_batch`` x the task's
+#: horizon (the most its episodes can last). They only order the tasks of a parallel backend
+#: (:func:`longest_first`), never change a result.
+SECONDS_PER_UNIT = {"cpo": 1.7e-5, "pppo": 1.7e-5, "lagrangian": 2.2e-5, "random": 2.4e-6,
+                    "pg": 5e-6, "sdqn": 7e-4, "dqn": 5e-4, "ppo": 5e-5, "a2c": 3e-5}
+
+
+def budget_steps(spec: RunSpec) -> float | None:
+    """``spec``'s budget in env steps (at most, for whole-episode batches), None if unknown."""
+    c = spec.config
+    if "total_steps" in c:
+        return float(c["total_steps"])
+    if {"iterations", "num_envs", "n_steps"} <= c.keys():
+        return float(c["iterations"] * c["num_envs"] * c["n_steps"])
+    if {"iterations", "episodes_per_batch"} <= c.keys():
+        try:
+            horizon = cmdp.spec_of(spec.env_id).horizon
+        except KeyError:                   # not a registered CMDP: no horizon to go by
+            return None
+        return float(c["iterations"] * c["episodes_per_batch"] * horizon)
+    return None
 
 
 def estimated_seconds(spec: RunSpec) -> float | None:
     """A rough guess of ``spec``'s training time (:data:`SECONDS_PER_UNIT`), None if unknown."""
-    rate, c = SECONDS_PER_UNIT.get(spec.algo), spec.config
-    if rate is None:
-        return None
-    if "total_steps" in c:
-        units = c["total_steps"]
-    elif "episodes_per_batch" in c and "iterations" in c:
-        units = c["iterations"] * c["episodes_per_batch"]
-    elif {"iterations", "num_envs", "n_steps"} <= c.keys():
-        units = c["iterations"] * c["num_envs"] * c["n_steps"]
-    else:
-        return None
-    return float(units) * rate
+    rate, steps = SECONDS_PER_UNIT.get(spec.algo), budget_steps(spec)
+    return None if rate is None or steps is None else steps * rate
 
 
 def longest_first(tasks: list[list[RunSpec]]) -> list[list[RunSpec]]:

@@ -235,12 +235,18 @@ def test_the_parallel_backends_start_the_longest_tasks_first():
     assert sorted(map(id, ordered)) == sorted(map(id, tasks))      # the same tasks, reordered
     guesses = [sum(ex.estimated_seconds(s) for s in t) for t in ordered]
     assert guesses == sorted(guesses, reverse=True)
-    # a run's budget in its own units: episodes, or env steps
+    # a run's budget in env steps: whole episodes count the task's horizon (at most)
     cpo, sdqn, ppo = ex.plan("cpo", [0], iterations=10)[0], ex.plan("sdqn", [0])[0], \
         ex.plan("ppo", [0], iterations=2)[0]
-    assert ex.estimated_seconds(cpo) == pytest.approx(10 * 5 * ex.SECONDS_PER_UNIT["cpo"])
+    gather = ex.plan("cpo", [0], "pppo_lite/PointGather-v0", iterations=10)[0]
+    assert ex.budget_steps(cpo) == 10 * 5 * 200 and ex.budget_steps(sdqn) == 60_000
+    assert ex.budget_steps(ppo) == 2 * 4 * 128
+    assert ex.budget_steps(gather) == 10 * 5 * pppo_lite.cmdp.spec_of("PointGather-v0").horizon
+    assert ex.estimated_seconds(cpo) == pytest.approx(10_000 * ex.SECONDS_PER_UNIT["cpo"])
     assert ex.estimated_seconds(sdqn) == pytest.approx(60_000 * ex.SECONDS_PER_UNIT["sdqn"])
-    assert ex.estimated_seconds(ppo) == pytest.approx(2 * 4 * 128 * ex.SECONDS_PER_UNIT["ppo"])
+    off_registry = ex.RunSpec("cpo", "pppo_lite.cpo", "CPOConfig",
+                              dict(cpo.config, env_id="CartPole-v1"))
+    assert ex.budget_steps(off_registry) is None and ex.estimated_seconds(off_registry) is None
     # equal guesses keep their order; a run whose time cannot be guessed leaves the order alone
     two = [[s] for s in ex.plan("pppo", [0, 1], iterations=3)]
     assert ex.longest_first(two) == two
