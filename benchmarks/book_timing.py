@@ -31,7 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pppo_lite import book, core
+from pppo_lite import book, core, experiment
 
 CHAPTER_GOAL_S = 180.0
 BOOK_GOAL_S = 900.0
@@ -39,19 +39,15 @@ SLOW_CELL_S = 5.0
 
 
 def training_seconds(runs: Path) -> dict:
-    """Return {(folder, agent): (runs, summed train_seconds)} over the saved runs under ``runs``."""
+    """Return {(folder, agent): (runs, summed train_seconds)} over the saved runs under ``runs``
+    (:func:`pppo_lite.experiment.load_results` in every folder that holds any)."""
     out: dict = {}
-    for path in sorted(runs.rglob("*.json")):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue
-        seconds = record.get("train_seconds") if isinstance(record, dict) else None
-        if not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
-            continue
-        key = (str(path.parent.relative_to(runs)), record.get("algo", "?"))
-        n, total = out.get(key, (0, 0.0))
-        out[key] = (n + 1, total + float(seconds))
+    for folder in sorted({path.parent for path in runs.rglob("*.json")}):
+        for result in experiment.load_results(folder):
+            if math.isfinite(result.train_seconds):
+                key = (str(folder.relative_to(runs)), result.spec.algo)
+                n, total = out.get(key, (0, 0.0))
+                out[key] = (n + 1, total + result.train_seconds)
     return out
 
 
